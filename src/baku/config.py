@@ -1,0 +1,301 @@
+"""Typed configuration: dataclasses, named presets from the paper's hyperparameter table, dotted overrides.
+
+``baku train metaworld data.path=/data/mw train.steps=2000 model.head=gmm``: the first word
+is a preset, every ``key=value`` after it overrides one field. Unknown keys and values of
+the wrong type are rejected with a message naming them. Every run writes the resolved
+config (``config.json``) and every checkpoint carries it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+
+class ConfigError(ValueError):
+    """A config key or value is invalid; the message names it."""
+
+
+@dataclass
+class DataConfig:
+    path: str = ""
+    """Dataset folder (a ``baku`` episode store)."""
+    history: int = 1
+    """Observation history length h (paper: 1, i.e. no history)."""
+    chunk: int = 10
+    """Action chunk length q predicted per step (paper: 10 LIBERO/Meta-World, 3 DMC, 20 xArm)."""
+    balance: Literal["task", "frame"] = "task"
+    """Sample a task uniformly, then an episode, then a step (paper) or sample frames uniformly."""
+    val_fraction: float = 0.05
+    """Fraction of each task's episodes held out for validation loss."""
+    max_episodes_per_task: int = 0
+    """Use at most this many episodes per task (0 = all; paper: 35 Meta-World, 50 LIBERO)."""
+    cameras: list[str] = field(default_factory=list)
+    """Camera names to use, in token order (empty = every camera in the dataset)."""
+    obs: Literal["pixels", "state"] = "pixels"
+    """Observation type: camera images (+ proprio) or the low-dimensional ``state`` vector (DMC)."""
+    use_proprio: bool = True
+    """Add a proprioception token when the dataset has ``proprio``."""
+    action_norm: Literal["minmax", "meanstd", "identity"] = "minmax"
+    """Action normalization: min/max to [-1, 1] (matches the tanh MLP head), mean/std, or none."""
+    lowdim_norm: Literal["minmax", "meanstd", "identity"] = "meanstd"
+    """Normalization of proprio/state inputs."""
+    num_workers: int = 0
+    """Data-loading worker processes; 0 = one prefetch thread in the trainer (best on 2 cores)."""
+    prefetch: int = 4
+    """Batches prepared ahead of the training step."""
+
+
+@dataclass
+class ModelConfig:
+    image_size: int = 84
+    """Expected square image size (paper: 84 Meta-World, 128 LIBERO/xArm)."""
+    repr_dim: int = 512
+    """Width of every sensory token before the trunk."""
+    hidden_dim: int = 256
+    """Trunk width (paper: 256; the model-size sweep uses 128/256/512/1024)."""
+    trunk: str = "gpt"
+    """Observation trunk: 'gpt' (causal transformer)."""
+    n_layer: int = 8
+    """Transformer layers."""
+    n_head: int = 4
+    """Attention heads."""
+    dropout: float = 0.1
+    """Dropout in the trunk."""
+    block_size: int = 0
+    """Positional-embedding table size; 0 = exactly the sequence length this config needs."""
+    head: str = "mlp"
+    """Action head (see ``baku.models.heads.HEADS``)."""
+    head_hidden: int = 256
+    """Hidden width of the action head."""
+    head_layers: int = 2
+    """Hidden layers of the MLP action head."""
+    film: bool = True
+    """FiLM-condition the image encoder on the instruction."""
+    separate_encoders: bool = False
+    """One image encoder per camera instead of one shared encoder."""
+    language: bool = True
+    """Use the instruction (prompt token + FiLM)."""
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 600_000
+    """Optimizer steps."""
+    batch_size: int = 64
+    """Global batch size (split evenly across DDP ranks)."""
+    lr: float = 1e-4
+    """AdamW learning rate."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    schedule: Literal["constant", "cosine"] = "constant"
+    """Learning-rate schedule after warm-up (paper: constant)."""
+    warmup_steps: int = 0
+    """Linear warm-up steps."""
+    grad_clip: float = 0.0
+    """Clip the global gradient norm to this value (0 = off)."""
+    ema: float = 0.0
+    """EMA decay of weights used by the policy (0 = off, e.g. 0.999)."""
+    precision: Literal["bf16", "fp32"] = "bf16"
+    """Autocast dtype for forward/backward (bf16: 2-3x faster on our CPUs)."""
+    channels_last: bool = True
+    """Run convolutions in channels-last memory format."""
+    compile: bool = False
+    """Wrap the model in torch.compile (60-100 s to compile on CPU)."""
+    seed: int = 0
+    """Seed for weights, dropout and the batch sequence."""
+    device: str = "auto"
+    """'auto' (cuda if present), 'cpu', 'cuda'."""
+    threads: int = 0
+    """Torch compute threads (0 = all cores minus data workers)."""
+    log_every: int = 50
+    """Steps between log lines (JSONL + TensorBoard)."""
+    save_every: int = 5000
+    """Steps between checkpoints (one is always written at the end)."""
+    keep_checkpoints: int = 2
+    """Checkpoints kept on disk (oldest deleted first)."""
+    val_every: int = 0
+    """Steps between validation-loss evaluations (0 = only at the end)."""
+    val_batches: int = 4
+    """Batches per validation evaluation."""
+    out_dir: str = "runs"
+    """Parent folder of run directories."""
+    run_name: str = ""
+    """Run directory name (default: preset and time)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+@dataclass
+class PolicyConfig:
+    ensemble: Literal["exp", "open_loop", "first"] = "exp"
+    """Temporal ensembling (exp weights), execute each chunk open-loop, or the first action only."""
+    ensemble_m: float = 0.01
+    """Ensembling weight exp(-m*i), i = 0 the oldest prediction (paper: 0.01)."""
+
+
+@dataclass
+class Config:
+    preset: str = "custom"
+    """Preset this config started from."""
+    suite: str = "custom"
+    """Suite the data comes from (metaworld, libero, dmc, xarm, custom, synthetic)."""
+    demos_per_task: int = 0
+    """Demonstrations per task the paper uses for this suite (informational; collection uses it)."""
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+
+def _preset(**kw) -> Config:
+    cfg = Config()
+    apply_overrides(cfg, [f"{k.replace('__', '.')}={v}" for k, v in kw.items()])
+    return cfg
+
+
+PRESETS: dict[str, typing.Callable[[], Config]] = {
+    # Paper appendix, table "List of hyperparameters".
+    "metaworld": lambda: _preset(preset="metaworld", suite="metaworld", demos_per_task=35, model__image_size=84,
+                                 data__chunk=10, train__steps=600_000, train__batch_size=64, data__use_proprio=False),
+    "libero": lambda: _preset(preset="libero", suite="libero", demos_per_task=50, model__image_size=128,
+                              data__chunk=10, train__steps=600_000, train__batch_size=64),
+    "dmc": lambda: _preset(preset="dmc", suite="dmc", demos_per_task=500, data__obs="state", data__chunk=3,
+                           train__steps=2_000_000, train__batch_size=128),
+    "xarm": lambda: _preset(preset="xarm", suite="xarm", demos_per_task=15, model__image_size=128, data__chunk=20,
+                            train__steps=200_000, train__batch_size=64),
+    # Small and fast: the synthetic toy task used by tests and the offline demo.
+    "tiny": lambda: _preset(preset="tiny", suite="synthetic", model__image_size=32, model__n_layer=2,
+                            model__hidden_dim=64, model__repr_dim=64, model__head_hidden=64, model__dropout=0.0,
+                            data__chunk=4, train__steps=300, train__batch_size=32, train__log_every=25,
+                            train__save_every=100, data__val_fraction=0.1),
+}
+
+
+def preset(name: str) -> Config:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+def _field_types(obj) -> dict[str, Any]:
+    hints = typing.get_type_hints(type(obj))
+    return {f.name: hints[f.name] for f in dataclasses.fields(obj)}
+
+
+def _parse(key: str, raw: Any, typ: Any) -> Any:
+    origin = typing.get_origin(typ)
+    if origin is Literal:
+        choices = typing.get_args(typ)
+        if raw not in choices:
+            raise ConfigError(f"{key}: {raw!r} is not one of {list(choices)}")
+        return raw
+    if origin in (list,):
+        (inner,) = typing.get_args(typ)
+        if isinstance(raw, str):
+            raw = [s for s in raw.split(",") if s.strip()]
+        return [_parse(key, r, inner) for r in raw]
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(typ) if a is not type(None)]
+        if raw in (None, "none", "None"):
+            return None
+        return _parse(key, raw, args[0])
+    try:
+        if typ is bool:
+            if isinstance(raw, bool):
+                return raw
+            if str(raw).lower() in ("1", "true", "yes", "on"):
+                return True
+            if str(raw).lower() in ("0", "false", "no", "off"):
+                return False
+            raise ValueError
+        if typ is int:
+            if isinstance(raw, float) and not raw.is_integer():
+                raise ValueError
+            return int(float(raw)) if isinstance(raw, str) and "e" in raw.lower() else int(raw)
+        if typ is float:
+            return float(raw)
+        if typ is str:
+            return str(raw)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: {raw!r} is not a valid {typ.__name__}") from None
+    raise ConfigError(f"{key}: unsupported type {typ}")
+
+
+def set_value(cfg: Config, dotted: str, raw: Any) -> None:
+    node, parts = cfg, dotted.split(".")
+    for i, part in enumerate(parts):
+        types_ = _field_types(node)
+        if part not in types_:
+            where = ".".join(parts[:i]) or "config"
+            raise ConfigError(f"unknown config key {dotted!r}: {where} has no field {part!r} "
+                              f"(fields: {', '.join(sorted(types_))})")
+        if i == len(parts) - 1:
+            if dataclasses.is_dataclass(getattr(node, part)):
+                raise ConfigError(f"{dotted!r} is a section; set one of its fields, e.g. {dotted}.<field>=...")
+            setattr(node, part, _parse(dotted, raw, types_[part]))
+        else:
+            node = getattr(node, part)
+            if not dataclasses.is_dataclass(node):
+                raise ConfigError(f"unknown config key {dotted!r}: {'.'.join(parts[:i + 1])} is not a section")
+
+
+def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like section.key=value")
+        key, value = item.split("=", 1)
+        set_value(cfg, key.strip(), value.strip())
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    checks = [
+        (cfg.data.history >= 1, "data.history must be >= 1"),
+        (cfg.data.chunk >= 1, "data.chunk must be >= 1"),
+        (0 <= cfg.data.val_fraction < 1, "data.val_fraction must be in [0, 1)"),
+        (cfg.train.steps >= 1, "train.steps must be >= 1"),
+        (cfg.train.batch_size >= 1, "train.batch_size must be >= 1"),
+        (cfg.train.lr > 0, "train.lr must be > 0"),
+        (0 <= cfg.train.ema < 1, "train.ema must be in [0, 1)"),
+        (cfg.model.hidden_dim % max(cfg.model.n_head, 1) == 0, "model.hidden_dim must be divisible by model.n_head"),
+        (cfg.model.n_layer >= 1 and cfg.model.n_head >= 1, "model.n_layer and model.n_head must be >= 1"),
+        (0 <= cfg.model.dropout < 1, "model.dropout must be in [0, 1)"),
+        (cfg.policy.ensemble_m >= 0, "policy.ensemble_m must be >= 0"),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise ConfigError(msg)
+
+
+def to_dict(cfg: Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict) -> Config:
+    """Rebuild a Config from ``to_dict`` output; unknown keys are an error (a config from a newer baku)."""
+    cfg = Config()
+
+    def fill(node, sub: dict, prefix: str):
+        types_ = _field_types(node)
+        for k, v in sub.items():
+            key = f"{prefix}{k}"
+            if k not in types_:
+                raise ConfigError(f"unknown config key {key!r}")
+            if dataclasses.is_dataclass(getattr(node, k)):
+                fill(getattr(node, k), v, key + ".")
+            else:
+                setattr(node, k, _parse(key, v, types_[k]))
+
+    fill(cfg, d, "")
+    validate(cfg)
+    return cfg
+
+
+def dumps(cfg: Config) -> str:
+    return json.dumps(to_dict(cfg), indent=2)

@@ -1,0 +1,137 @@
+"""Training windows: observation history h, action chunk q, explicit padding masks.
+
+A window is anchored at step t of an episode of length L (t is the *current* step, the
+last of the history). It holds
+
+- observations at steps t-h+1 … t; steps before 0 repeat frame 0 and are flagged in
+  ``obs_mask`` (False = padding),
+- for each of those h steps s, the chunk of actions s … s+q-1; steps past L-1 repeat the
+  last action and are flagged in ``action_mask`` so that the loss ignores them (the
+  reference trains on zero-padding instead, teaching "gripper 0" at episode ends).
+
+Batches are a pure function of (seed, step): a resumed run, or a run on N ranks that
+each take their shard of the global batch, sees exactly the samples of a single
+uninterrupted run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from baku.data.store import EpisodeStore
+
+
+def split_episodes(store: EpisodeStore, val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
+    """Split episode ids into train / validation, per task, keeping at least one training episode per task."""
+    rng = np.random.default_rng(seed)
+    by_task: dict[str, list[int]] = {}
+    for e in store.episodes:
+        by_task.setdefault(e["task"], []).append(e["id"])
+    train, val = [], []
+    for ids in by_task.values():
+        ids = list(rng.permutation(ids))
+        n_val = min(int(round(val_fraction * len(ids))), len(ids) - 1)
+        val += ids[:n_val]
+        train += ids[n_val:]
+    return sorted(int(i) for i in train), sorted(int(i) for i in val)
+
+
+@dataclass
+class Batch:
+    """A batch of windows as numpy arrays (uint8 images until they reach the model).
+
+    images: uint8[B, T, V, H, W, 3] (V cameras in ``WindowSampler.cameras`` order), or None
+    proprio: float32[B, T, P] or None;  state: float32[B, T, S] or None
+    actions: float32[B, T, q, A];  action_mask: bool[B, T, q];  obs_mask: bool[B, T]
+    instruction: int64[B], index into ``store.instructions``;  task: int64[B]
+    """
+
+    images: np.ndarray | None
+    proprio: np.ndarray | None
+    state: np.ndarray | None
+    actions: np.ndarray
+    action_mask: np.ndarray
+    obs_mask: np.ndarray
+    instruction: np.ndarray
+    task: np.ndarray
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {k: v for k, v in self.__dict__.items() if v is not None}
+
+
+class WindowSampler:
+    """Draws windows from ``episodes`` of ``store``; task-balanced (paper) or frame-balanced."""
+
+    def __init__(self, store: EpisodeStore, episodes: list[int] | None = None, history: int = 1, chunk: int = 10,
+                 balance: str = "task", seed: int = 0, cameras: list[str] | None = None):
+        if history < 1 or chunk < 1:
+            raise ValueError(f"history and chunk must be >= 1, got history={history} chunk={chunk}")
+        if balance not in ("task", "frame"):
+            raise ValueError(f"balance must be 'task' or 'frame', got {balance!r}")
+        self.store, self.h, self.q, self.balance, self.seed = store, history, chunk, balance, seed
+        self.episodes = np.array(sorted(episodes if episodes is not None else range(len(store))), dtype=np.int64)
+        if len(self.episodes) == 0:
+            raise ValueError("the sampler was given no episodes")
+        self.cameras = cameras if cameras is not None else store.cameras
+        self.lengths = store.lengths[self.episodes]
+        self.instr_index = {s: i for i, s in enumerate(store.instructions)}
+        self.task_index = {s: i for i, s in enumerate(store.tasks)}
+        tasks = np.array([self.task_index[store.episodes[e]["task"]] for e in self.episodes])
+        self.task_groups = [np.flatnonzero(tasks == t) for t in np.unique(tasks)]
+        self.cum = np.cumsum(self.lengths)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.cum[-1])
+
+    def draw(self, step: int, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+        """Episode ids [B] and anchor steps [B] of global batch ``step`` (deterministic)."""
+        rng = np.random.default_rng([self.seed, step])
+        if self.balance == "frame":
+            flat = rng.integers(0, self.num_frames, batch_size)
+            pos = np.searchsorted(self.cum, flat, side="right")
+            anchors = flat - np.concatenate([[0], self.cum])[pos]
+        else:
+            groups = rng.integers(0, len(self.task_groups), batch_size)
+            pos = np.array([g[rng.integers(0, len(g))] for g in (self.task_groups[i] for i in groups)])
+            anchors = (rng.random(batch_size) * self.lengths[pos]).astype(np.int64)
+        return self.episodes[pos], anchors
+
+    def batch(self, step: int, batch_size: int, rank: int = 0, world: int = 1) -> Batch:
+        """This rank's shard of global batch ``step`` (global size ``batch_size``)."""
+        eps, anchors = self.draw(step, batch_size)
+        per = batch_size // world
+        return self.fetch(eps[rank * per:(rank + 1) * per], anchors[rank * per:(rank + 1) * per])
+
+    def fetch(self, eps: np.ndarray, anchors: np.ndarray) -> Batch:
+        st, h, q = self.store, self.h, self.q
+        B = len(eps)
+        act_dim = st.dim("actions")
+        actions = np.empty((B, h, q, act_dim), np.float32)
+        action_mask = np.empty((B, h, q), bool)
+        obs_mask = np.empty((B, h), bool)
+        images = None
+        if self.cameras:
+            H, W, _ = st.keys[f"images.{self.cameras[0]}"]["shape"]
+            images = np.empty((B, h, len(self.cameras), H, W, 3), np.uint8)
+        low = {k: np.empty((B, h, st.dim(k)), np.float32) for k in ("proprio", "state") if k in st.keys}
+        steps = np.arange(h)
+        offs = np.arange(q)
+        for b, (ep, t) in enumerate(zip(eps.tolist(), anchors.tolist())):
+            L = int(st.episodes[ep]["length"])
+            obs_t = t - h + 1 + steps  # [h]
+            obs_mask[b] = obs_t >= 0
+            obs_rows = np.clip(obs_t, 0, L - 1)
+            act_t = obs_rows[:, None] + offs[None, :]  # [h, q]
+            action_mask[b] = (act_t < L) & obs_mask[b][:, None]
+            a = st.read_rows(ep, "actions", np.clip(act_t, 0, L - 1).reshape(-1))
+            actions[b] = a.reshape(h, q, act_dim)
+            for k, arr in low.items():
+                arr[b] = st.read_rows(ep, k, obs_rows)
+            for v, cam in enumerate(self.cameras):
+                images[b, :, v] = st.read_rows(ep, f"images.{cam}", obs_rows)
+        instr = np.array([self.instr_index[st.episodes[e]["instruction"]] for e in eps.tolist()], np.int64)
+        task = np.array([self.task_index[st.episodes[e]["task"]] for e in eps.tolist()], np.int64)
+        return Batch(images, low.get("proprio"), low.get("state"), actions, action_mask, obs_mask, instr, task)

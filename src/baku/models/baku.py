@@ -1,0 +1,158 @@
+"""The BAKU policy network: sensory encoders -> token sequence -> trunk -> action head.
+
+Tokens (one row per step, prompt once in front)::
+
+    [lang] + for t in 1..T: [view_1(t) ... view_V(t), proprio(t) | state(t), ACT]
+
+The trunk's outputs at the ACT positions ([B, T, hidden]) go to the action head, which
+predicts a whole chunk of q actions per step as one q*A vector.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn as nn
+from einops import rearrange
+
+from baku.config import Config
+from baku.models.heads import HEADS
+from baku.models.mlp import mlp
+from baku.models.normalizer import Normalizer
+from baku.models.resnet_film import FiLMResNet
+from baku.models.text import TEXT_DIM
+from baku.models.trunk import TRUNKS
+
+
+@dataclass
+class ModelSpec:
+    """What the data looks like; derived from the dataset, stored in every checkpoint."""
+
+    cameras: list[str]
+    action_dim: int
+    proprio_dim: int = 0
+    state_dim: int = 0
+    image_size: int = 0
+    instructions: list[str] = field(default_factory=list)
+    action_meaning: list[str] = field(default_factory=list)
+    fps: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class BakuModel(nn.Module):
+    def __init__(self, cfg: Config, spec: ModelSpec, stats: dict):
+        super().__init__()
+        m, d = cfg.model, cfg.data
+        self.cfg, self.spec = cfg, spec
+        self.history, self.chunk = d.history, d.chunk
+        self.use_lang = m.language
+        self.use_state = d.obs == "state"
+        self.cameras = [] if self.use_state else list(spec.cameras)
+        self.use_proprio = (not self.use_state) and d.use_proprio and spec.proprio_dim > 0
+        if not self.use_state and not self.cameras:
+            raise ValueError("data.obs=pixels but the dataset has no cameras; use data.obs=state")
+        if self.use_state and spec.state_dim == 0:
+            raise ValueError("data.obs=state but the dataset has no 'state' key")
+        R = m.repr_dim
+        film = m.film and m.language
+        n_enc = len(self.cameras) if m.separate_encoders else min(1, len(self.cameras))
+        self.encoders = nn.ModuleList([FiLMResNet(R, R, film=film) for _ in range(n_enc)])
+        self.lang_proj = mlp([TEXT_DIM, R, R]) if self.use_lang else None
+        self.proprio_proj = mlp([spec.proprio_dim, R, R]) if self.use_proprio else None
+        self.state_proj = mlp([spec.state_dim, R, R]) if self.use_state else None
+        self.action_token = nn.Parameter(torch.randn(1, 1, 1, R))
+        per_step = len(self.cameras) + int(self.use_proprio or self.use_state) + 1
+        self.tokens_per_step, self.n_prompt = per_step, int(self.use_lang)
+        need = self.n_prompt + self.history * per_step
+        block = m.block_size or need
+        if block < need:
+            raise ValueError(f"model.block_size={block} is smaller than the {need} tokens this config needs")
+        self.trunk = TRUNKS[m.trunk](R, m.hidden_dim, m.n_layer, m.n_head, m.dropout, block)
+        if m.head not in HEADS:
+            raise ValueError(f"unknown model.head {m.head!r}; choose one of {sorted(HEADS)}")
+        self.head = HEADS[m.head](m.hidden_dim, spec.action_dim, d.chunk, m)
+        modes = {"actions": d.action_norm, "proprio": d.lowdim_norm, "state": d.lowdim_norm}
+        self.normalizer = Normalizer(stats, modes)
+        self.register_buffer("instr_emb", torch.zeros(len(spec.instructions), TEXT_DIM))
+        self._init_linear()
+
+    def _init_linear(self):
+        # Orthogonal weights, zero bias, as the authors' weight_init does for every Linear.
+        for mod in self.modules():
+            if isinstance(mod, nn.Linear):
+                nn.init.orthogonal_(mod.weight)
+                if mod.bias is not None:
+                    nn.init.zeros_(mod.bias)
+
+    # ------------------------------------------------------------------------------------------
+    def features(self, images: torch.Tensor | None, lowdim: torch.Tensor | None, lang: torch.Tensor | None
+                 ) -> torch.Tensor:
+        """images uint8 [B, T, V, H, W, 3]; lowdim (normalized proprio or state) [B, T, P];
+        lang [B, 384] -> action-token features [B, T, hidden]."""
+        ref = images if images is not None else lowdim
+        B, T = ref.shape[:2]
+        cond = self.lang_proj(lang) if self.use_lang else None  # [B, R]
+        step_tokens = []
+        if self.cameras:
+            V = images.shape[2]
+            # uint8 NHWC -> float NCHW with channels-last strides: the permute is free.
+            x = images.permute(0, 1, 2, 5, 3, 4).float().div_(255.0)
+            views = []
+            for v in range(V):
+                enc = self.encoders[v if len(self.encoders) > 1 else 0]
+                xv = rearrange(x[:, :, v], "b t c h w -> (b t) c h w")
+                if self.cfg.train.channels_last:
+                    xv = xv.contiguous(memory_format=torch.channels_last)
+                cv = None if cond is None else cond.repeat_interleave(T, dim=0)
+                views.append(rearrange(enc(xv, cv), "(b t) r -> b t r", b=B))
+            step_tokens.append(torch.stack(views, dim=2))  # [B, T, V, R]
+        if self.proprio_proj is not None:
+            step_tokens.append(self.proprio_proj(lowdim).unsqueeze(2))
+        if self.state_proj is not None:
+            step_tokens.append(self.state_proj(lowdim).unsqueeze(2))
+        dtype = step_tokens[0].dtype
+        step_tokens.append(self.action_token.to(dtype).expand(B, T, 1, -1))
+        seq = rearrange(torch.cat(step_tokens, dim=2), "b t k r -> b (t k) r")
+        if cond is not None:
+            seq = torch.cat([cond.unsqueeze(1).to(seq.dtype), seq], dim=1)
+        out = self.trunk(seq)[:, self.n_prompt:]
+        return out[:, self.tokens_per_step - 1::self.tokens_per_step]  # the ACT positions, [B, T, hidden]
+
+    def _inputs(self, batch: dict[str, torch.Tensor]):
+        lowdim = None
+        if self.use_state:
+            lowdim = self.normalizer.normalize("state", batch["state"])
+        elif self.use_proprio:
+            lowdim = self.normalizer.normalize("proprio", batch["proprio"])
+        lang = batch.get("lang")
+        if lang is None and self.use_lang:
+            lang = self.instr_emb[batch["instruction"]]
+        return batch.get("images") if self.cameras else None, lowdim, lang
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """batch: images/proprio/state [B, T, ...], actions [B, T, q, A] raw, action_mask [B, T, q]."""
+        feat = self.features(*self._inputs(batch))
+        target = rearrange(self.normalizer.normalize("actions", batch["actions"]), "b t q a -> b t (q a)")
+        return self.head.loss(feat, target.float(), batch["action_mask"])
+
+    @torch.no_grad()
+    def predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Unnormalized action chunks for the last history step: [B, q, A]."""
+        feat = self.features(*self._inputs(batch))[:, -1:]
+        chunk = self.head.predict(feat).float()[:, 0]
+        return self.normalizer.unnormalize("actions", rearrange(chunk, "b (q a) -> b q a", q=self.chunk))
+
+
+def param_counts(model: BakuModel) -> dict[str, int]:
+    """Parameters per module (trainable and frozen), as reported in README and tested."""
+    n = lambda mod: sum(p.numel() for p in mod.parameters()) if mod is not None else 0  # noqa: E731
+    counts = {
+        "vision": n(model.encoders), "language": n(model.lang_proj), "proprio": n(model.proprio_proj),
+        "state": n(model.state_proj), "action_token": model.action_token.numel(), "trunk": n(model.trunk),
+        "head": n(model.head),
+    }
+    counts["total"] = sum(counts.values())
+    return counts

@@ -1,0 +1,6 @@
+"""Action heads behind one interface; ``HEADS`` maps a config name to its class."""
+
+from baku.models.heads.base import HEADS, ActionHead, register_head
+from baku.models.heads import mlp  # noqa: F401  (registers "mlp")
+
+__all__ = ["HEADS", "ActionHead", "register_head"]
