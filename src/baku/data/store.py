@@ -274,7 +274,9 @@ class EpisodeStore:
         if hit is None:
             with open(self._file(ep, key), "rb") as f:
                 version = np.lib.format.read_magic(f)
-                shape, fortran, dtype = np.lib.format._read_array_header(f, version)
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, fortran, dtype = read_header(f)
                 if fortran:
                     raise DatasetError(f"episode {ep}: key '{key}' is Fortran-ordered")
                 hit = (f.tell(), dtype, shape)

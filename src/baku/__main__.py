@@ -1,0 +1,5 @@
+import sys
+
+from baku.cli import main
+
+sys.exit(main())

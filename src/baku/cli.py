@@ -1,0 +1,53 @@
+"""The ``baku`` command. Each sub-command lives in ``baku/commands/<name>.py`` and exposes
+``add_parser(subparsers)``, which registers its arguments and sets ``func(args) -> int``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS = ["train", "info", "act", "synth", "collect", "eval", "serve", "record", "ablate", "demo"]
+
+
+class UserError(Exception):
+    """An error caused by input; printed as one line, without a traceback."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="baku", description="Train, evaluate and deploy BAKU multi-task policies.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            mod = importlib.import_module(f"baku.commands.{name}")
+        except ModuleNotFoundError as e:
+            if e.name == f"baku.commands.{name}":
+                continue  # command not part of this build
+            raise
+        mod.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    from baku.config import ConfigError
+    from baku.data.store import DatasetError
+    from baku.train.checkpoint import CheckpointError
+
+    try:
+        return int(args.func(args) or 0)
+    except (UserError, ConfigError, DatasetError, CheckpointError, FileNotFoundError) as e:
+        print(f"baku {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"baku {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

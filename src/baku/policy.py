@@ -1,0 +1,204 @@
+"""Checkpoint -> actions. ``Policy.from_checkpoint(path)`` needs nothing but the checkpoint.
+
+Observations are raw and batched over N environments::
+
+    obs = {"images": {camera: uint8[N, H, W, 3]},   # pixel policies
+           "proprio": float32[N, P],                # if the policy uses proprioception
+           "state": float32[N, S],                  # state policies (DMC)
+           "instruction": str | list[str]}          # one per env, or one for all
+
+``act(obs)`` returns unnormalized float32[N, A] actions for the current step, after
+temporal ensembling (or open-loop chunk execution, or first action; ``policy.ensemble``).
+Call ``reset()`` (or ``reset(env_ids)``) at the start of each episode.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+
+from baku.config import from_dict
+from baku.ensemble import ChunkExecutor, TemporalEnsembler
+from baku.models.baku import BakuModel, ModelSpec
+from baku.train.checkpoint import load_weights, read_meta
+
+
+class ObservationError(ValueError):
+    """An observation does not match what the policy was trained on; the message names the key."""
+
+
+class Policy:
+    def __init__(self, model: BakuModel, meta: dict, device: str = "cpu", ensemble: str | None = None,
+                 ensemble_m: float | None = None, allow_new_instructions: bool = True):
+        self.model = model.to(device).eval()
+        self.device, self.meta = device, meta
+        self.cfg, self.spec = model.cfg, model.spec
+        self.step = meta.get("step", 0)
+        self.mode = ensemble or self.cfg.policy.ensemble
+        self.m = self.cfg.policy.ensemble_m if ensemble_m is None else ensemble_m
+        self.allow_new_instructions = allow_new_instructions
+        self._emb = {s: model.instr_emb[i].cpu().numpy() for i, s in enumerate(self.spec.instructions)}
+        self.num_envs = 0
+        self.last_chunk: np.ndarray | None = None
+
+    @classmethod
+    def from_checkpoint(cls, path, device: str = "cpu", **kw) -> "Policy":
+        meta = read_meta(path)
+        cfg = from_dict(meta["config"])
+        model = BakuModel(cfg, ModelSpec(**meta["spec"]), meta["stats"])
+        missing, unexpected = model.load_state_dict(load_weights(path), strict=False)
+        if missing or unexpected:
+            raise ValueError(f"checkpoint {meta['path']} does not fit this baku version: missing {missing[:5]}, "
+                             f"unexpected {unexpected[:5]}")
+        return cls(model, meta, device=device, **kw)
+
+    # --- description ---------------------------------------------------------------------------
+    @property
+    def chunk(self) -> int:
+        return self.model.chunk
+
+    @property
+    def action_dim(self) -> int:
+        return self.spec.action_dim
+
+    def describe(self) -> dict:
+        s = self.spec
+        return {"cameras": self.model.cameras, "image_size": s.image_size, "proprio_dim": s.proprio_dim
+                if self.model.use_proprio else 0, "state_dim": s.state_dim if self.model.use_state else 0,
+                "action_dim": s.action_dim, "action_meaning": s.action_meaning, "chunk": self.chunk,
+                "history": self.model.history, "control_hz": s.fps, "instructions": list(s.instructions),
+                "suite": self.cfg.suite, "step": self.step, "ensemble": self.mode,
+                "accepts_new_instructions": self.allow_new_instructions}
+
+    # --- episode state ---------------------------------------------------------------------------
+    def reset(self, num_envs: int | None = None, env_ids=None) -> None:
+        """Start new episodes: all envs (optionally changing their number) or just ``env_ids``."""
+        if num_envs is not None or self.num_envs == 0 or env_ids is None:
+            n = num_envs or self.num_envs or 1
+            self.num_envs = n
+            self._ens = TemporalEnsembler(n, self.chunk, self.action_dim, self.m)
+            self._exec = ChunkExecutor(n, self.chunk, self.action_dim)
+            self._hist = [deque(maxlen=self.model.history) for _ in range(n)]
+            return
+        self._ens.reset(env_ids)
+        self._exec.reset(env_ids)
+        for i in np.atleast_1d(env_ids):
+            self._hist[int(i)].clear()
+
+    # --- inference ----------------------------------------------------------------------------
+    def embed_instructions(self, texts: list[str]) -> np.ndarray:
+        missing = [t for t in dict.fromkeys(texts) if t not in self._emb]
+        if missing:
+            if not self.allow_new_instructions:
+                raise ObservationError(f"instruction {missing[0]!r} is not one this policy was trained on; known: "
+                                       f"{self.spec.instructions}")
+            from baku.models.text import embed
+            for t, v in zip(missing, embed(missing)):
+                self._emb[t] = v
+        return np.stack([self._emb[t] for t in texts])
+
+    def _check(self, obs: dict) -> tuple[int, dict]:
+        if not isinstance(obs, dict):
+            raise ObservationError(f"observation must be a dict, got {type(obs).__name__}")
+        m, s, arrays = self.model, self.spec, {}
+        n = None
+        if m.cameras:
+            imgs = obs.get("images")
+            if not isinstance(imgs, dict):
+                raise ObservationError(f"key 'images' must map camera names {m.cameras} to uint8 [N, H, W, 3] arrays")
+            views = []
+            for cam in m.cameras:
+                if cam not in imgs:
+                    raise ObservationError(f"key 'images.{cam}' is missing (cameras: {m.cameras})")
+                x = np.asarray(imgs[cam])
+                if x.ndim == 3:
+                    x = x[None]
+                if x.dtype != np.uint8 or x.ndim != 4 or x.shape[-1] != 3:
+                    raise ObservationError(f"key 'images.{cam}' must be uint8 [N, H, W, 3], got {x.dtype}{list(x.shape)}")
+                if s.image_size and x.shape[1:3] != (s.image_size, s.image_size):
+                    raise ObservationError(f"key 'images.{cam}' is {x.shape[1]}x{x.shape[2]}, the policy was trained "
+                                           f"on {s.image_size}x{s.image_size}")
+                views.append(x)
+            arrays["images"] = np.stack(views, axis=1)  # [N, V, H, W, 3]
+            n = len(views[0])
+        for key, dim, used in (("proprio", s.proprio_dim, m.use_proprio), ("state", s.state_dim, m.use_state)):
+            if not used:
+                continue
+            if key not in obs:
+                raise ObservationError(f"key '{key}' is missing (float32 [N, {dim}])")
+            x = np.asarray(obs[key], dtype=np.float32)
+            x = x[None] if x.ndim == 1 else x
+            if x.ndim != 2 or x.shape[1] != dim:
+                raise ObservationError(f"key '{key}' must be [N, {dim}], got {list(x.shape)}")
+            if not np.isfinite(x).all():
+                raise ObservationError(f"key '{key}' contains NaN or inf")
+            arrays[key] = x
+            n = n or len(x)
+        if n is None:
+            raise ObservationError("observation holds no images, proprio or state")
+        for k, v in arrays.items():
+            if len(v) != n:
+                raise ObservationError(f"key '{k}' has {len(v)} envs, others have {n}")
+        instr = obs.get("instruction")
+        if m.use_lang:
+            instr = [instr] * n if isinstance(instr, str) else instr
+            if not isinstance(instr, (list, tuple)) or len(instr) != n or not all(isinstance(t, str) and t.strip()
+                                                                                  for t in instr):
+                raise ObservationError(f"key 'instruction' must be a non-empty string or a list of {n} strings")
+            arrays["lang"] = self.embed_instructions([t.strip() for t in instr])
+        return n, arrays
+
+    def predict_chunk(self, obs: dict, _arrays=None) -> np.ndarray:
+        """Stateless: the action chunk [N, q, A] for these observations as the only history."""
+        n, arrays = _arrays if _arrays is not None else self._check(obs)
+        batch = {k: torch.from_numpy(v).unsqueeze(1).to(self.device) for k, v in arrays.items() if k != "lang"}
+        if "lang" in arrays:
+            batch["lang"] = torch.from_numpy(arrays["lang"]).to(self.device)
+        with torch.inference_mode():
+            return self.model.predict(batch).cpu().numpy()
+
+    def act(self, obs: dict, env_ids=None) -> np.ndarray:
+        """Actions float32[N, A] for the current step of each env (``env_ids`` = a subset of envs)."""
+        n, arrays = self._check(obs)
+        if self.num_envs == 0:
+            self.reset(num_envs=n)
+        ids = np.arange(n) if env_ids is None else np.asarray(env_ids)
+        if len(ids) != n or (len(ids) and ids.max() >= self.num_envs):
+            raise ObservationError(f"got {n} observations for env ids {ids.tolist()} of {self.num_envs} envs")
+        h = self.model.history
+        if h > 1:  # stack each env's last h observations; before step h-1, repeat the first (as in training)
+            for j, i in enumerate(ids.tolist()):
+                self._hist[i].append({k: v[j] for k, v in arrays.items() if k != "lang"})
+            stacked = {}
+            for k in arrays:
+                if k == "lang":
+                    continue
+                rows = []
+                for i in ids.tolist():
+                    hist = list(self._hist[i])
+                    hist = [hist[0]] * (h - len(hist)) + hist
+                    rows.append(np.stack([o[k] for o in hist]))
+                stacked[k] = np.stack(rows)
+            batch = {k: torch.from_numpy(v).to(self.device) for k, v in stacked.items()}
+        else:
+            batch = {k: torch.from_numpy(v).unsqueeze(1).to(self.device) for k, v in arrays.items() if k != "lang"}
+        if "lang" in arrays:
+            batch["lang"] = torch.from_numpy(arrays["lang"]).to(self.device)
+        if self.mode == "open_loop":
+            need = self._exec.needs_query()[ids]
+            chunks = None
+            if need.any():
+                sub = {k: v[torch.from_numpy(need)] for k, v in batch.items()}
+                with torch.inference_mode():
+                    chunks = self.model.predict(sub).cpu().numpy()
+            full = self._exec.update(chunks, ids[need])
+            self.last_chunk = chunks
+            return full[ids]
+        with torch.inference_mode():
+            chunks = self.model.predict(batch).cpu().numpy()
+        self.last_chunk = chunks
+        if self.mode == "first":
+            return chunks[:, 0].astype(np.float32)
+        return self._ens.update(chunks, ids)
