@@ -132,6 +132,9 @@ class BakuModel(nn.Module):
             lang = self.instr_emb[batch["instruction"]]
         return batch.get("images") if self.cameras else None, lowdim, lang
 
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return self.loss(batch)  # DDP and torch.compile wrap forward()
+
     def loss(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """batch: images/proprio/state [B, T, ...], actions [B, T, q, A] raw, action_mask [B, T, q]."""
         feat = self.features(*self._inputs(batch))

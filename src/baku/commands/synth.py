@@ -1,0 +1,27 @@
+"""``baku synth OUT``: write the synthetic two-instruction toy dataset (for trying baku without a simulator)."""
+
+from __future__ import annotations
+
+from baku.cli import UserError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("synth", help="write a small synthetic multi-task dataset")
+    p.add_argument("out")
+    p.add_argument("--episodes-per-task", type=int, default=20)
+    p.add_argument("--image-size", type=int, default=32)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from baku.data.synthetic import make_toy_dataset
+
+    if Path(args.out).exists():
+        raise UserError(f"{args.out} already exists; choose a new folder")
+    path = make_toy_dataset(args.out, episodes_per_task=args.episodes_per_task, image_size=args.image_size,
+                            seed=args.seed)
+    print(f"wrote {path}")
+    return 0

@@ -1,0 +1,90 @@
+"""Dataset + config -> model, samplers and the metadata every checkpoint carries."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from baku.config import Config, to_dict
+from baku.data.checks import check_store
+from baku.data.sampler import WindowSampler, split_episodes
+from baku.data.store import DatasetError, EpisodeStore
+from baku.models.baku import BakuModel, ModelSpec
+
+
+@dataclass
+class Built:
+    store: EpisodeStore
+    model: BakuModel
+    train_sampler: WindowSampler
+    val_sampler: WindowSampler | None
+    meta: dict  # config / spec / stats, stored in every checkpoint
+
+
+def _limit_per_task(store: EpisodeStore, ids: list[int], k: int) -> list[int]:
+    if k <= 0:
+        return ids
+    seen: dict[str, int] = {}
+    out = []
+    for i in ids:
+        t = store.episodes[i]["task"]
+        if seen.get(t, 0) < k:
+            out.append(i)
+            seen[t] = seen.get(t, 0) + 1
+    return out
+
+
+def build(cfg: Config, embed_text: bool = True) -> Built:
+    d = cfg.data
+    if not d.path:
+        raise DatasetError("data.path is not set: pass data.path=/path/to/dataset")
+    store = EpisodeStore(d.path)
+    cams = list(d.cameras) or store.cameras
+    unknown = [c for c in cams if c not in store.cameras]
+    if unknown:
+        raise DatasetError(f"{store.root}: camera {unknown[0]!r} is not in the dataset (cameras: {store.cameras})")
+    need = ["actions"] + ([f"images.{c}" for c in cams] if d.obs == "pixels" else ["state"])
+    check_store(store, need)
+    if store.stats is None:
+        raise DatasetError(f"{store.root}: stats.json is missing (the dataset was not closed by DatasetWriter)")
+    if d.obs == "pixels":
+        size = store.keys[f"images.{cams[0]}"]["shape"][:2]
+        if size != [cfg.model.image_size] * 2:
+            raise DatasetError(f"{store.root}: images are {size[0]}x{size[1]} but model.image_size="
+                               f"{cfg.model.image_size}; set model.image_size={size[0]} or re-collect")
+    ids = _limit_per_task(store, list(range(len(store))), d.max_episodes_per_task)
+    train_ids, val_ids = split_episodes(store, d.val_fraction, cfg.train.seed) if len(ids) > 1 else (ids, [])
+    train_ids = [i for i in train_ids if i in set(ids)]
+    val_ids = [i for i in val_ids if i in set(ids)]
+    info = store.info
+    spec = ModelSpec(cameras=cams if d.obs == "pixels" else [], action_dim=store.dim("actions"),
+                     proprio_dim=store.dim("proprio"), state_dim=store.dim("state"),
+                     image_size=cfg.model.image_size if d.obs == "pixels" else 0,
+                     instructions=store.instructions, action_meaning=list(info.get("action_meaning", [])),
+                     fps=float(info.get("fps", 0) or 0))
+    model = BakuModel(cfg, spec, store.stats)
+    if embed_text and cfg.model.language:
+        import torch
+
+        from baku.models.text import embed
+
+        model.instr_emb.copy_(torch.from_numpy(embed(store.instructions)))
+    kw = dict(history=d.history, chunk=d.chunk, balance=d.balance, cameras=spec.cameras)
+    train_s = WindowSampler(store, train_ids, seed=cfg.train.seed, **kw)
+    val_s = WindowSampler(store, val_ids, seed=cfg.train.seed + 1, **kw) if val_ids else None
+    meta = {"config": to_dict(cfg), "spec": spec.to_dict(), "stats": store.stats,
+            "dataset": {"path": str(store.root), "episodes": len(store), "train_episodes": len(train_ids),
+                        "val_episodes": len(val_ids), "info": info}}
+    return Built(store, model, train_s, val_s, meta)
+
+
+def fingerprint(store: EpisodeStore, episodes: list[int]) -> str:
+    """Identifies the training data (for caches of pre-fitted head stages)."""
+    import hashlib
+
+    h = hashlib.sha256(str(store.root.resolve()).encode())
+    h.update(np.asarray(episodes, np.int64).tobytes())
+    h.update(store.lengths[episodes].tobytes())
+    h.update(repr(store.stats).encode())
+    return h.hexdigest()[:16]

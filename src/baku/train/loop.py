@@ -1,0 +1,239 @@
+"""The training loop: AdamW, bf16 autocast, optional schedule / clipping / EMA / compile, DDP, exact resume.
+
+One command for every scale::
+
+    baku train metaworld data.path=D                          # CPU or one GPU
+    torchrun --nproc_per_node 4 -m baku train metaworld data.path=D   # DDP (NCCL on GPU, gloo on CPU)
+
+``train.batch_size`` is the global batch; each rank takes its shard of the step's batch,
+so N ranks see exactly the samples of one process.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+from baku.config import Config, dumps, from_dict  # noqa: F401
+from baku.train import checkpoint as ckpt
+from baku.train.build import build, fingerprint
+from baku.train.loader import BatchStream
+from baku.train.logger import RunLogger
+
+
+def _dist_setup(device_pref: str) -> tuple[int, int, torch.device]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    use_cuda = torch.cuda.is_available() if device_pref == "auto" else device_pref.startswith("cuda")
+    if use_cuda and not torch.cuda.is_available():
+        raise RuntimeError("train.device=cuda but no CUDA device is available")
+    device = torch.device(f"cuda:{local}" if use_cuda else "cpu")
+    if use_cuda:
+        torch.cuda.set_device(device)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if use_cuda else "gloo")
+    return rank, world, device
+
+
+def _lr_lambda(cfg: Config):
+    t = cfg.train
+
+    def f(step: int) -> float:
+        if t.warmup_steps and step < t.warmup_steps:
+            return (step + 1) / t.warmup_steps
+        if t.schedule == "cosine":
+            p = (step - t.warmup_steps) / max(1, t.steps - t.warmup_steps)
+            return 0.5 * (1 + math.cos(math.pi * min(1.0, p)))
+        return 1.0
+    return f
+
+
+class EMA:
+    """Exponential moving average of every floating tensor in the state dict (fp32)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.shadow = {k: v.detach().clone().float() for k, v in model.state_dict().items()}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        for k, v in model.state_dict().items():
+            if v.dtype.is_floating_point:
+                self.shadow[k].mul_(self.decay).add_(v.detach().float(), alpha=1 - self.decay)
+            else:
+                self.shadow[k].copy_(v)
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def _validate(model, sampler, cfg: Config, device, autocast) -> float:
+    model.eval()
+    losses = []
+    with torch.no_grad(), autocast():
+        for i in range(cfg.train.val_batches):
+            b = sampler.batch(i, min(cfg.train.batch_size, 64))
+            losses.append(float(model.loss(_to_device({k: torch.from_numpy(v) for k, v in b.as_dict().items()},
+                                                       device))["loss"]))
+    model.train()
+    return sum(losses) / len(losses)
+
+
+def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int | None = None) -> Path:
+    """Train and return the run directory. ``resume``: a run directory to continue (its config is used).
+    ``max_steps``: stop after this step (checkpointing) even if ``train.steps`` is larger (for tests/pausing)."""
+    rank, world, device = _dist_setup(cfg.train.device)
+    if resume is not None:  # the caller passes the run's saved config (plus any overrides)
+        run_dir = Path(resume)
+        if not (run_dir / "config.json").exists():
+            raise ckpt.CheckpointError(f"{run_dir}: not a run directory (no config.json)")
+    else:
+        name = cfg.train.run_name or f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+        run_dir = Path(cfg.train.out_dir) / name
+    t = cfg.train
+    threads = t.threads or max(1, (os.cpu_count() or 2) // world - cfg.data.num_workers)
+    torch.set_num_threads(threads)
+    torch.manual_seed(t.seed)
+    built = build(cfg)
+    model = built.model.to(device)
+    if t.channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    if rank == 0:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(dumps(cfg))
+    head = model.head
+    if head.needs_fit():
+        from baku.train.prefit import prefit_head
+
+        chunks, masks = _fit_chunks(built, model)
+        prefit_head(head, chunks, masks, Path(t.out_dir) / ".cache" / "prefit",
+                    fingerprint(built.store, built.train_sampler.episodes.tolist()),
+                    log=print if rank == 0 else (lambda *a, **k: None))
+    opt = torch.optim.AdamW(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg))
+    start = 0
+    ema = EMA(model, t.ema) if t.ema > 0 else None
+    if resume is not None and (run_dir / "checkpoints" / "latest").exists():
+        start, raw = ckpt.load_train_state(run_dir, opt)
+        weights = ckpt.load_weights(run_dir)
+        model.load_state_dict(raw if raw is not None else weights)
+        if ema is not None:
+            ema.shadow = {k: v.float().to(device) for k, v in weights.items()}
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg), last_epoch=start - 1)
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda"
+                                                        else None)
+    loss_fn = torch.compile(net) if t.compile else net
+
+    def autocast():
+        if t.precision == "bf16":
+            return torch.autocast(device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    stop = min(t.steps, max_steps if max_steps is not None else t.steps)
+    stream = BatchStream(built.train_sampler, start, stop, t.batch_size, rank, world, cfg.data.num_workers,
+                         cfg.data.prefetch, pin=device.type == "cuda")
+    logger = RunLogger(run_dir, enabled=rank == 0)
+    bar = None
+    if rank == 0 and t.progress and stop > start:
+        from tqdm import tqdm
+
+        bar = tqdm(total=stop, initial=start, desc="train", unit="step", dynamic_ncols=True, mininterval=1.0)
+    model.train()
+    acc = {"loss": 0.0, "n": 0, "wait": 0.0, "t0": time.perf_counter(), "gn": 0.0}
+
+    def save(step: int):
+        if rank != 0:
+            return
+        sd = ema.shadow if ema is not None else model.state_dict()
+        ckpt.save_checkpoint(run_dir, step, sd, built.meta, opt, raw_sd=model.state_dict() if ema else None,
+                             keep=t.keep_checkpoints)
+
+    try:
+        for step in range(start, stop):
+            batch = _to_device(stream.next(), device)
+            with autocast():
+                out = _loss(loss_fn, batch)
+            loss = out["loss"]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gn = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip if t.grad_clip > 0 else float("inf"))
+            opt.step()
+            sched.step()
+            if ema is not None:
+                ema.update(model)
+            acc["loss"] += float(loss.detach())
+            acc["gn"] += float(gn)
+            acc["n"] += 1
+            done = step + 1
+            if bar is not None:
+                bar.update(1)
+            if done % t.log_every == 0 or done == stop:
+                dt = time.perf_counter() - acc["t0"]
+                wait = stream.wait_s - acc["wait"]
+                row = {"loss": acc["loss"] / acc["n"], "lr": sched.get_last_lr()[0], "grad_norm": acc["gn"] / acc["n"],
+                       "samples_per_s": acc["n"] * t.batch_size / dt, "data_wait_s": wait, "compute_s": dt - wait,
+                       "data_wait_frac": wait / dt}
+                row.update({k: float(v) for k, v in out.items() if k != "loss" and torch.is_tensor(v) and v.numel() == 1})
+                if built.val_sampler is not None and rank == 0 and (
+                        (t.val_every and done % t.val_every == 0) or done == stop):
+                    row["val_loss"] = _validate(model, built.val_sampler, cfg, device, autocast)
+                logger.log(done, row)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{row['samples_per_s']:.0f}")
+                acc.update(loss=0.0, n=0, gn=0.0, wait=stream.wait_s, t0=time.perf_counter())
+            if done % t.save_every == 0 and done != stop:
+                save(done)
+        if stop > start:
+            save(stop)
+    finally:
+        stream.close()
+        logger.close()
+        if bar is not None:
+            bar.close()
+    if world > 1:
+        dist.barrier()
+    return run_dir
+
+
+def _loss(net, batch):
+    # DDP needs forward() to be the call; BakuModel.loss is reached through it.
+    if isinstance(net, torch.nn.parallel.DistributedDataParallel) or hasattr(net, "_orig_mod"):
+        return net(batch)
+    return net.loss(batch)
+
+
+def _fit_chunks(built, model, max_windows: int = 200_000):
+    """Normalized training chunks [N, q*A] and masks [N, q] for pre-fit head stages (k-means, VQ-VAE)."""
+    import numpy as np
+
+    s = built.train_sampler
+    n = min(s.num_frames, max_windows)
+    eps, anchors = [], []
+    for e, L in zip(s.episodes.tolist(), s.lengths.tolist()):
+        eps += [e] * L
+        anchors += list(range(L))
+    idx = np.random.default_rng(0).permutation(len(eps))[:n]
+    eps, anchors = np.array(eps)[idx], np.array(anchors)[idx]
+    cams, s.cameras = s.cameras, []  # actions only: skip image reads
+    try:
+        chunks, masks = [], []
+        for i in range(0, n, 4096):
+            b = s.fetch(eps[i:i + 4096], anchors[i:i + 4096])
+            a = torch.from_numpy(b.actions[:, -1])
+            chunks.append(model.normalizer.normalize("actions", a.to(model.normalizer.actions_offset.device)).cpu()
+                          .reshape(len(a), -1).numpy())
+            masks.append(b.action_mask[:, -1])
+    finally:
+        s.cameras = cams
+    return np.concatenate(chunks), np.concatenate(masks)
