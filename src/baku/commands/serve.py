@@ -1,0 +1,98 @@
+"""``baku serve CHECKPOINT``: serve a trained policy to robots over websockets (msgpack, never pickle).
+
+    baku serve runs/xarm/checkpoints/latest                     # 127.0.0.1:8765, no token
+    baku serve RUN --host 0.0.0.0 --port 9000 --token-file ~/.baku-token
+
+Prints ``listening on ws://HOST:PORT`` once ready (``--port 0`` picks a free port). The token
+may also come from the environment variable BAKU_SERVE_TOKEN (so it is not visible in ``ps``).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import sys
+from pathlib import Path
+
+from baku.cli import UserError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("serve", help="serve a checkpoint to robots (websocket + msgpack)")
+    p.add_argument("checkpoint", help="run folder, checkpoint folder or model.safetensors")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 opens it to the network)")
+    p.add_argument("--port", type=int, default=8765, help="TCP port (0 = any free port; default 8765)")
+    p.add_argument("--token", help="shared secret clients must send (default: $BAKU_SERVE_TOKEN, else none)")
+    p.add_argument("--token-file", help="read the shared secret from this file")
+    p.add_argument("--max-message-mb", type=float, default=16.0, help="largest request accepted (default 16 MiB)")
+    p.add_argument("--max-clients", type=int, default=64, help="concurrent sessions (default 64)")
+    p.add_argument("--device", default="cpu", help="torch device for inference (cpu, cuda)")
+    p.add_argument("--threads", type=int, default=0, help="torch compute threads (0 = torch's default)")
+    p.add_argument("--ensemble", choices=["exp", "open_loop", "first"],
+                   help="override the checkpoint's action execution (temporal ensembling by default)")
+    p.add_argument("--no-new-instructions", action="store_true",
+                   help="refuse instructions the policy was not trained on (no text encoder at serve time)")
+    p.add_argument("--quiet", action="store_true", help="do not log sessions")
+    p.set_defaults(func=run)
+
+
+def _token(args) -> str | None:
+    if args.token and args.token_file:
+        raise UserError("give --token or --token-file, not both")
+    if args.token_file:
+        try:
+            tok = Path(args.token_file).expanduser().read_text().strip()
+        except OSError as e:
+            raise UserError(f"--token-file {args.token_file}: {e.strerror}") from None
+        if not tok:
+            raise UserError(f"--token-file {args.token_file} is empty")
+        return tok
+    return args.token or os.environ.get("BAKU_SERVE_TOKEN") or None
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def run(args) -> int:
+    if not 0 <= args.port <= 65535:
+        raise UserError(f"--port {args.port} is not a TCP port (0-65535)")
+    if args.max_message_mb <= 0 or args.max_clients < 1:
+        raise UserError("--max-message-mb must be > 0 and --max-clients >= 1")
+    token = _token(args)
+    import torch
+
+    from baku.policy import Policy
+    from baku.serve.server import PolicyServer
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    kw = {"allow_new_instructions": not args.no_new_instructions}
+    if args.ensemble:
+        kw["ensemble"] = args.ensemble
+    policy = Policy.from_checkpoint(args.checkpoint, device=args.device, **kw)
+    d = policy.describe()
+    log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    server = PolicyServer(policy, token=token, max_message_bytes=int(args.max_message_mb * (1 << 20)),
+                          max_clients=args.max_clients, log=log)
+    if not _is_loopback(args.host) and token is None:
+        print(f"baku serve: warning: listening on {args.host} without a token; anyone who can reach this port "
+              "can drive your robot's policy (use --token-file)", file=sys.stderr)
+
+    def ready(port: int) -> None:
+        print(f"policy {policy.meta.get('path')} (step {d['step']}): cameras {d['cameras']} "
+              f"{d['image_size']}px, proprio {d['proprio_dim']}, action {d['action_dim']}, chunk {d['chunk']}, "
+              f"{d['control_hz'] or '?'} Hz, {len(d['instructions'])} instructions", flush=True)
+        print(f"listening on ws://{args.host}:{port}" + (" (token required)" if token else ""), flush=True)
+
+    try:
+        server.run(args.host, args.port, ready=ready)
+    except OSError as e:
+        raise UserError(f"cannot listen on {args.host}:{args.port}: {e.strerror or e}") from None
+    return 0

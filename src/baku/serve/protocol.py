@@ -1,0 +1,33 @@
+"""The serving protocol, re-exported from the client package (its single source of truth).
+
+``baku_client/protocol.py`` (``clients/python``) defines the versioned message schema so
+that a robot machine can speak it without baku or torch. The server imports it from here.
+When the client package is not installed (a bare checkout), it is loaded from the
+repository's ``clients/python`` folder; installed baku wheels depend on ``pip install
+baku-client`` instead (``pip install -e clients/python`` in a checkout).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+try:
+    import baku_client.protocol as _p
+except ImportError:  # a source checkout without the client installed
+    _repo_client = Path(__file__).resolve().parents[3] / "clients" / "python"
+    if not (_repo_client / "baku_client" / "protocol.py").exists():
+        raise ImportError("baku serve needs the client package for its protocol: pip install -e clients/python "
+                          "(from the baku repository) or pip install baku-client") from None
+    sys.path.insert(0, str(_repo_client))
+    import baku_client.protocol as _p
+
+from baku_client.protocol import (  # noqa: E402  (re-exported names)
+    ERROR_CODES, FATAL_CODES, PROTOCOL_VERSION, JpegImage, ProtocolError, check_request, decode_array, decode_jpeg,
+    encode_array, encode_jpeg, encode_obs, error, hello, infer, pack, ping, request_id, reset, unpack,
+)
+
+__all__ = ["ERROR_CODES", "FATAL_CODES", "PROTOCOL_VERSION", "JpegImage", "ProtocolError", "check_request",
+           "decode_array", "decode_jpeg", "encode_array", "encode_jpeg", "encode_obs", "error", "hello", "infer",
+           "pack", "ping", "request_id", "reset", "unpack"]
+module = _p

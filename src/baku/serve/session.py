@@ -1,0 +1,121 @@
+"""One connection's episode: its own Policy object (hence its own temporal-ensembling and
+history state) over the model every session shares.
+
+A session serves one robot: observations arrive unbatched (``images: {cam: uint8[H, W, 3]}``,
+``proprio: float32[P]``) and get a leading batch dimension of 1 here. ``decode`` turns a
+wire OBS map into what ``Policy.act`` takes, raising ``ProtocolError("bad_observation")``
+with a message naming the key for anything that does not fit; ``infer`` and ``reset``
+must only be called from the server's single inference thread.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+import uuid
+
+import numpy as np
+
+from baku.policy import ObservationError, Policy
+from baku.serve.protocol import JpegImage, ProtocolError
+
+OBS_KEYS = ("images", "proprio", "state", "instruction", "timestamp")
+_counter = itertools.count(1)
+
+
+def _bad(msg: str) -> ProtocolError:
+    return ProtocolError("bad_observation", msg)
+
+
+def _vector(key: str, v) -> np.ndarray:
+    """proprio/state: a numeric array [D] (or [1, D]) or a list of numbers -> float32[1, D]."""
+    if isinstance(v, np.ndarray):
+        if v.dtype.kind not in "fiu":
+            raise _bad(f"key '{key}' must be a float32 array, got dtype {v.dtype}")
+        x = v.astype(np.float32, copy=False)
+    elif isinstance(v, list) and all(isinstance(e, (int, float)) and not isinstance(e, bool) for e in v):
+        x = np.asarray(v, np.float32)
+    else:
+        raise _bad(f"key '{key}' must be a float32 array [D], got {type(v).__name__}")
+    if x.ndim == 2 and x.shape[0] == 1:
+        x = x[0]
+    if x.ndim != 1:
+        raise _bad(f"key '{key}' must be one robot's vector [D], got shape {list(x.shape)}")
+    return x[None]
+
+
+class Session:
+    """A client's episode state. template: the server's Policy (its model and metadata are shared)."""
+
+    def __init__(self, template: Policy, peer: str = ""):
+        self.id = f"s{next(_counter)}-{uuid.uuid4().hex[:6]}"
+        self.peer = peer
+        # A Policy is cheap: it references the shared model and holds only this session's buffers.
+        self.policy = Policy(template.model, template.meta, device=template.device, ensemble=template.mode,
+                             ensemble_m=template.m, allow_new_instructions=template.allow_new_instructions)
+        self.policy.reset(num_envs=1)
+        d = template.describe()
+        self.cameras: list[str] = list(d["cameras"])
+        self.image_size: int = int(d["image_size"] or 0)
+        self.step = 0
+        self.requests = 0
+        self.started = time.time()
+
+    # --- decoding (any thread) -----------------------------------------------------------
+    def decode(self, obs: dict) -> dict:
+        """Wire OBS map -> Policy.act observation with batch dimension 1."""
+        unknown = sorted(set(obs) - set(OBS_KEYS))
+        if unknown:
+            raise _bad(f"key '{unknown[0]}' is not an observation key; expected some of {list(OBS_KEYS[:4])}")
+        out: dict = {}
+        if self.cameras:
+            imgs = obs.get("images")
+            if not isinstance(imgs, dict):
+                raise _bad(f"key 'images' must map the cameras {self.cameras} to uint8 [H, W, 3] images")
+            extra = sorted(set(imgs) - set(self.cameras), key=str)
+            if extra:
+                raise _bad(f"key 'images.{extra[0]}' is not a camera of this policy (cameras: {self.cameras})")
+            out["images"] = {}
+            for cam in self.cameras:
+                if cam not in imgs:
+                    raise _bad(f"key 'images.{cam}' is missing (cameras: {self.cameras})")
+                im = imgs[cam]
+                hw = (self.image_size, self.image_size) if self.image_size else None
+                if isinstance(im, JpegImage):
+                    im = im.decode(hw, where=f"images.{cam}")
+                elif not isinstance(im, np.ndarray):
+                    raise _bad(f"key 'images.{cam}' must be a uint8 [H, W, 3] array or a JPEG, got "
+                               f"{type(im).__name__}")
+                if im.ndim == 4 and im.shape[0] == 1:
+                    im = im[0]
+                if im.dtype != np.uint8 or im.ndim != 3 or im.shape[-1] != 3:
+                    raise _bad(f"key 'images.{cam}' must be uint8 [H, W, 3], got {im.dtype}{list(im.shape)}")
+                if hw and im.shape[:2] != hw:
+                    raise _bad(f"key 'images.{cam}' is {im.shape[0]}x{im.shape[1]}, the policy was trained on "
+                               f"{hw[0]}x{hw[1]} (resize on the robot side)")
+                out["images"][cam] = im[None]
+        for key in ("proprio", "state"):
+            if key in obs:
+                out[key] = _vector(key, obs[key])
+        if "instruction" in obs:
+            if not isinstance(obs["instruction"], str):
+                raise _bad(f"key 'instruction' must be a string, got {type(obs['instruction']).__name__}")
+            out["instruction"] = obs["instruction"]
+        return out
+
+    # --- inference thread only ------------------------------------------------------------
+    def infer(self, obs: dict, return_chunk: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        """One step: action float32[A] (and this step's chunk float32[q, A] when asked)."""
+        try:
+            action = self.policy.act(obs)
+        except ObservationError as e:
+            raise _bad(str(e)) from None
+        self.step += 1
+        chunk = None
+        if return_chunk and self.policy.last_chunk is not None:
+            chunk = np.asarray(self.policy.last_chunk[0], np.float32)
+        return np.asarray(action[0], np.float32), chunk
+
+    def reset(self) -> None:
+        self.policy.reset(num_envs=1)
+        self.step = 0
