@@ -82,7 +82,7 @@ def kmeans(data: np.ndarray | torch.Tensor, k: int, iters: int = 100, seed: int 
             centers[empty] = x[worst]
         changed = n if prev is None else int((idx != prev).sum())
         prev = idx
-        bar.set_postfix(inertia=f"{inertia:.4g}", changed=changed)
+        bar.set_postfix(inertia=f"{inertia:.4g}", changed=changed, refresh=False)
         if changed == 0 and not empty.any():
             break
     bar.close()
