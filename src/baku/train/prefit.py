@@ -50,7 +50,7 @@ def _restore(head, path: Path, key: str, log: Callable) -> bool:
             return False
         head.load_fit_state(load_file(str(path)))
         return True
-    except (OSError, ValueError, KeyError, RuntimeError) as e:  # unreadable or stale layout: refit
+    except Exception as e:  # noqa: BLE001  unreadable (SafetensorError is no OSError) or stale layout: refit
         log(f"prefit {head.name}: cache {path} unusable ({e}); refitting")
         return False
 

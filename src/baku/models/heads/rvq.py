@@ -132,6 +132,7 @@ def train_vqvae(vq: ResidualVQVAE, chunks: np.ndarray, elem_mask: np.ndarray, st
                 log(f"vqvae step {step + 1}/{steps}: recon L1 {float(rec):.4f}, commitment {float(commit):.4g}, "
                     f"codes used per level {usage}")
     bar.close()
-    for p in params:
+    for p in params:  # frozen, and no stale .grad: the trainer's AdamW would otherwise step (and decay) them
+        p.grad = None
         p.requires_grad_(False)
     return metrics
