@@ -1,0 +1,57 @@
+"""``baku collect SUITE``: record scripted-expert demonstrations into a dataset store."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("collect", help="record scripted-expert demonstrations (Meta-World) into a dataset",
+                       description="Record scripted-expert demonstrations into a baku dataset. Resumable: re-run "
+                                   "the same command after an interruption to continue.")
+    p.add_argument("suite", choices=["metaworld"], help="simulated suite")
+    p.add_argument("--tasks", default="paper",
+                   help="task set (paper = the 36 tasks of the paper's table, mt10, mt50, easy) or a comma-separated "
+                        "list, e.g. drawer-open,button-press-topdown (default: paper)")
+    p.add_argument("--demos", type=int, default=35, help="successful demonstrations per task (paper: 35)")
+    p.add_argument("--image-size", type=int, default=84, help="square image size in pixels (paper: 84)")
+    p.add_argument("--out", required=True, help="dataset folder to write (built in OUT.partial until complete)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="worker processes, each with its own renderer (1 = in this process; on 2 cores more rarely "
+                        "helps)")
+    p.add_argument("--render", choices=["fast", "default"], default="fast",
+                   help="fast: shadows, reflections and MSAA off (~10x faster on CPU); default: MuJoCo's visuals. "
+                        "Evaluation uses the same setting as the dataset")
+    p.add_argument("--camera", default=None, help="override the per-task camera (corner/corner3) for every task")
+    p.add_argument("--tail", type=int, default=5, help="steps recorded after the first success")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from baku.cli import UserError
+    from baku.suites.base import SuiteError
+    from baku.suites.collect import CollectConfig, collect
+    from baku.suites.render import RenderBackendError
+
+    cfg = CollectConfig(suite=args.suite, tasks=args.tasks, demos=args.demos, image_size=args.image_size,
+                        out=args.out, workers=args.workers, render=args.render, camera=args.camera, tail=args.tail)
+    try:
+        summary = collect(cfg, progress=not args.no_progress)
+    except (SuiteError, RenderBackendError) as e:
+        raise UserError(str(e)) from None
+    print(format_summary(summary))
+    return 0 if not summary["short"] else 1
+
+
+def format_summary(summary: dict) -> str:
+    lines = [f"dataset: {summary['path']} ({summary['episodes']} episodes)",
+             f"this run: {summary['frames']} env steps in {summary['wall_s']:.0f} s "
+             f"({summary['steps_per_s']:.0f} steps/s incl. rendering)",
+             "expert success per task (kept / attempts):"]
+    for task, s in summary["expert"].items():
+        rate = "n/a" if s["success_rate"] is None else f"{100 * s['success_rate']:.0f}%"
+        lines.append(f"  {task:32s} {s['successes']:4d} / {s['attempts']:<4d} {rate}")
+    if summary["short"]:
+        lines.append("WARNING: gave up before reaching --demos for: " + ", ".join(summary["short"]))
+    return "\n".join(lines)

@@ -1,0 +1,154 @@
+"""Evaluation report folder: JSON, Markdown table, per-task bar chart, episode videos.
+
+Layout::
+
+    REPORT/
+      results.json       everything ``evaluate_policy`` returns (per-episode seeds and outcomes included)
+      results.md         per-task success with 95% Wilson intervals, the suite mean, the protocol
+      success.png        per-task success bars with interval whiskers, the mean as a line
+      videos/<task>_ep<k>_<success|failure>.mp4   one file per episode (the first few of each task)
+
+Plots use matplotlib's Agg backend (no display needed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+class VideoWriter:
+    """Writes one MP4 per episode from uint8[H, W, 3] frames, upscaled for viewing."""
+
+    def __init__(self, folder: str | os.PathLike, fps: float = 30.0, min_size: int = 256):
+        self.folder, self.fps, self.min_size = Path(folder), float(fps), min_size
+
+    def _scale(self, size: int) -> int:
+        # Integer upscaling keeps pixels sharp; H.264 wants sides divisible by 16.
+        for k in range(1, 17):
+            if size * k >= self.min_size and (size * k) % 16 == 0:
+                return k
+        return max(1, -(-self.min_size // size))
+
+    def write(self, task: str, episode: int, success: bool, frames: list[np.ndarray]) -> str:
+        import imageio.v2 as imageio
+
+        self.folder.mkdir(parents=True, exist_ok=True)
+        path = self.folder / f"{task}_ep{episode:02d}_{'success' if success else 'failure'}.mp4"
+        k = self._scale(frames[0].shape[0])
+        tmp = path.with_name(f".{path.stem}.tmp.mp4")
+        with imageio.get_writer(tmp, fps=self.fps, codec="libx264", quality=7, macro_block_size=1,
+                                ffmpeg_log_level="error") as w:
+            for f in frames:
+                w.append_data(np.repeat(np.repeat(f, k, axis=0), k, axis=1) if k > 1 else f)
+        os.replace(tmp, path)
+        return str(path)
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f}%"
+
+
+def markdown(results: dict) -> str:
+    m = results["mean"]
+    lines = [f"# Evaluation: {results['suite']}, checkpoint step {results.get('step')}", "",
+             f"- checkpoint: `{results.get('checkpoint')}`",
+             f"- {results['episodes_per_task']} episodes per task, {results['seeds']}",
+             f"- success rule: `{results['success_rule']}` "
+             f"({'success at any step, episode ends there' if results['success_rule'] == 'any' else 'success at the final step of the horizon'})",
+             f"- render setting: `{results['render']}`, {results['image_size']}x{results['image_size']} pixels, "
+             f"ensembling `{results.get('ensemble')}`", "",
+             "| task | instruction | success | 95% CI (Wilson) | mean length | horizon |",
+             "|---|---|---|---|---|---|"]
+    for t, r in results["tasks"].items():
+        lo, hi = r["ci95"]
+        lines.append(f"| {t} | {r['instruction']} | {r['successes']}/{r['episodes']} ({_pct(r['rate'])}) | "
+                     f"{_pct(lo)}-{_pct(hi)} | {r['mean_length']:.0f} | {r['horizon']} |")
+    lo, hi = m["ci95"]
+    lines.append(f"| **mean** | | **{m['successes']}/{m['episodes']} ({_pct(m['rate'])})** | "
+                 f"**{_pct(lo)}-{_pct(hi)}** | | |")
+    tm = results.get("timing", {})
+    if tm:
+        lines += ["", f"Evaluation took {tm['wall_s']:.0f} s: {tm['env_steps']} env steps "
+                      f"({tm['steps_per_s']:.0f} steps/s with rendering and inference, "
+                      f"{tm['episodes_per_min']:.1f} episodes/min; {tm['workers']} worker processes, "
+                      f"{tm['envs']} parallel envs)."]
+    return "\n".join(lines) + "\n"
+
+
+def bar_chart(results: dict, path: str | os.PathLike) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(results["tasks"])
+    rates = np.array([results["tasks"][t]["rate"] for t in tasks])
+    ci = np.array([results["tasks"][t]["ci95"] for t in tasks]).reshape(-1, 2)
+    err = np.stack([rates - ci[:, 0], ci[:, 1] - rates])
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.42 * len(tasks) + 1.5), 4.2))
+    x = np.arange(len(tasks))
+    ax.bar(x, rates, color="#4C78A8", yerr=err, capsize=3, ecolor="#333333")
+    mean = results["mean"]
+    ax.axhline(mean["rate"], color="#E45756", linestyle="--",
+               label=f"mean {mean['rate']:.2f} [{mean['ci95'][0]:.2f}, {mean['ci95'][1]:.2f}]")
+    ax.set_xticks(x, [t.removesuffix("-v3") for t in tasks], rotation=60, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (95% Wilson CI)")
+    ax.set_title(f"{results['suite']}: {results['episodes_per_task']} episodes/task, step {results.get('step')}")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def training_curve(log_jsonl: str | os.PathLike, path: str | os.PathLike) -> str | None:
+    """Loss (and validation loss, eval success if logged) against step from a run's ``log.jsonl``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in Path(log_jsonl).read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if "step" in r]
+    if not rows:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for key, style in (("loss", "-"), ("val_loss", "o--")):
+        pts = [(r["step"], r[key]) for r in rows if key in r]
+        if pts:
+            ax.plot(*zip(*pts), style, label=key)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    evals = [(r["step"], r["eval_success"]) for r in rows if "eval_success" in r]
+    if evals:
+        ax2 = ax.twinx()
+        ax2.plot(*zip(*evals), "s-", color="#E45756", label="eval success")
+        ax2.set_ylim(0, 1.05)
+        ax2.set_ylabel("eval success")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("training loss")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def write_report(results: dict, out: str | os.PathLike) -> dict[str, str]:
+    """Write results.json / results.md / success.png into ``out``; returns their paths."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = {"json": str(out / "results.json"), "markdown": str(out / "results.md"),
+             "chart": bar_chart(results, out / "success.png")}
+    Path(files["markdown"]).write_text(markdown(results))
+    videos = sorted(str(p) for p in (out / "videos").glob("*.mp4")) if (out / "videos").exists() else []
+    files["videos"] = videos
+    tmp = out / ".results.json.tmp"
+    tmp.write_text(json.dumps({**results, "report": files}, indent=1, default=str))
+    os.replace(tmp, files["json"])
+    return files

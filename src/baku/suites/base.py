@@ -1,0 +1,154 @@
+"""The suite/env protocol shared by demonstration collection and evaluation.
+
+A *suite* (Meta-World, later DMC/LIBERO) names its tasks, gives each task an instruction
+sentence, a camera, an episode horizon and a success rule, and builds environments. An
+*environment* runs one task and returns observations shaped like one row of the
+``Policy.act`` input::
+
+    obs = {"images": {camera: uint8[H, W, 3]},   # upright, physically correct orientation
+           "proprio": float32[P],
+           "state": float32[S],
+           "instruction": str}
+
+``step(action)`` returns ``(obs, success, info)``; ``success`` is the suite's per-step
+success flag (Meta-World's ``info["success"]`` is not sticky: the evaluation runner
+decides how per-step flags become an episode result, see ``baku.eval.runner``).
+
+Seeds: demonstrations draw their initial states from ``DEMO_SEEDS`` and evaluation from
+``EVAL_SEEDS``; the two ranges are disjoint by construction, so no evaluation episode
+starts from a state a demonstration started from.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+# Demonstration seeds are [0, 1e6); evaluation seeds start at 1e9. Disjoint by construction.
+DEMO_SEEDS = range(0, 1_000_000)
+EVAL_SEEDS = range(1_000_000_000, 1_000_000_000 + 1_000_000)
+
+
+class SuiteError(ValueError):
+    """Bad suite input (unknown task, camera, render setting); the message lists valid choices."""
+
+
+def demo_seed(k: int) -> int:
+    """The k-th demonstration attempt's seed (per task)."""
+    if not 0 <= k < len(DEMO_SEEDS):
+        raise SuiteError(f"demonstration attempt {k} is outside the demo seed range [0, {len(DEMO_SEEDS)})")
+    return DEMO_SEEDS[k]
+
+
+def eval_seed(k: int) -> int:
+    """The k-th evaluation episode's seed (per task): 1e9 + k, never a demonstration seed."""
+    if not 0 <= k < len(EVAL_SEEDS):
+        raise SuiteError(f"evaluation episode {k} is outside the eval seed range")
+    return EVAL_SEEDS[k]
+
+
+@dataclass(frozen=True)
+class TaskInfo:
+    """Static description of one task."""
+
+    name: str
+    instruction: str
+    camera: str
+    horizon: int
+    """Evaluation episode length in env steps (one policy decision per env step)."""
+
+
+class SuiteEnv(abc.ABC):
+    """One environment of one task. Not thread-safe; one per worker slot."""
+
+    task: TaskInfo
+    cameras: list[str]
+    image_size: int
+
+    @abc.abstractmethod
+    def reset(self, seed: int) -> dict[str, Any]:
+        """Start an episode from the initial state drawn with ``seed``; returns the first obs."""
+
+    @abc.abstractmethod
+    def step(self, action: np.ndarray) -> tuple[dict[str, Any], bool, dict[str, Any]]:
+        """Apply float32[A] ``action``; returns (obs, success at this step, info)."""
+
+    @abc.abstractmethod
+    def expert_action(self) -> np.ndarray:
+        """The scripted expert's action float32[A] for the current state."""
+
+    def close(self) -> None:
+        pass
+
+
+class Suite(abc.ABC):
+    """A named family of tasks."""
+
+    name: str
+    action_dim: int
+    action_meaning: list[str]
+    fps: float
+
+    @abc.abstractmethod
+    def task_names(self) -> list[str]:
+        """Every task the suite knows."""
+
+    @abc.abstractmethod
+    def task_sets(self) -> dict[str, list[str]]:
+        """Named task lists (e.g. ``paper``, ``mt10``)."""
+
+    @abc.abstractmethod
+    def task(self, name: str) -> TaskInfo:
+        """Description of one task (raises SuiteError listing the valid names)."""
+
+    @abc.abstractmethod
+    def make_env(self, task: str, image_size: int = 84, render: str = "fast", camera: str | None = None) -> SuiteEnv:
+        """A ready environment for ``task`` rendering ``image_size`` square images."""
+
+    def resolve_tasks(self, spec: str | list[str]) -> list[str]:
+        """``"paper"`` / ``"mt10"`` / ``"a,b,c"`` / a list -> canonical task names, validated, in order."""
+        sets = self.task_sets()
+        if isinstance(spec, str):
+            spec = spec.strip()
+            if spec in sets:
+                return list(sets[spec])
+            items = [s.strip() for s in spec.split(",") if s.strip()]
+        else:
+            items = [str(s).strip() for s in spec]
+        if not items:
+            raise SuiteError(f"no tasks given; use a task set ({', '.join(sets)}) or a comma-separated list")
+        out, unknown = [], []
+        for item in items:
+            name = self.canonical(item)
+            if name is None:
+                unknown.append(item)
+            elif name not in out:
+                out.append(name)
+        if unknown:
+            raise SuiteError(f"unknown {self.name} task(s): {', '.join(unknown)}. Task sets: {', '.join(sets)}. "
+                             f"Valid tasks: {', '.join(self.task_names())}")
+        return out
+
+    def canonical(self, name: str) -> str | None:
+        """Map an accepted spelling to the canonical task name, or None."""
+        return name if name in self.task_names() else None
+
+    def instruction_to_task(self) -> dict[str, str]:
+        return {self.task(t).instruction: t for t in self.task_names()}
+
+
+_SUITES: dict[str, Callable[[], Suite]] = {}
+
+
+def register(name: str, factory: Callable[[], Suite]) -> None:
+    _SUITES[name] = factory
+
+
+def get_suite(name: str) -> Suite:
+    """The suite called ``name`` (``metaworld``); raises SuiteError listing the known suites."""
+    if name not in _SUITES:
+        raise SuiteError(f"unknown suite {name!r}; simulated suites: {', '.join(sorted(_SUITES))}")
+    return _SUITES[name]()

@@ -1,0 +1,228 @@
+"""Scripted-expert demonstration collection into a baku dataset store.
+
+Each task's demonstrations come from consecutive demonstration seeds 0, 1, 2, ... (the
+seed fixes the initial object/goal positions). An episode runs the expert until the
+suite reports success (plus ``tail`` more steps, so the policy also sees what to do once
+the task is done), within the task's evaluation horizon; failed attempts are dropped and
+counted, and the expert's success rate per task is stored in the dataset metadata.
+
+Resuming: the dataset is built in ``<out>.partial``; a re-run with the same arguments
+continues it. Kept episodes record their seed, so each task resumes at the seed after
+its last kept one (the expert and physics are deterministic given the seed, so seeds
+between a kept one and an interruption would only fail again).
+
+Parallelism: tasks are handed to worker processes, each with its own environment and
+renderer; the main process is the only writer. On 2 cores, more than one rendering
+worker rarely helps (Mesa llvmpipe already uses both cores): measure with ``--workers``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import queue
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from baku.data.store import DatasetWriter, Episode
+from baku.suites import get_suite
+from baku.suites.base import SuiteError, demo_seed
+
+SETTINGS_KEYS = ("suite", "render", "image_size", "camera_override", "tail")
+
+
+@dataclass
+class CollectConfig:
+    suite: str = "metaworld"
+    tasks: list[str] = field(default_factory=list)
+    demos: int = 35
+    """Successful demonstrations to keep per task (paper: 35)."""
+    image_size: int = 84
+    out: str = ""
+    workers: int = 1
+    """1 = collect in this process; N > 1 = N worker processes."""
+    render: str = "fast"
+    camera: str | None = None
+    """Override the per-task camera for every task (None = the suite's choice per task)."""
+    tail: int = 5
+    """Steps recorded after the first success."""
+    max_attempts: int = 0
+    """Give up on a task after this many attempts (0 = 3 x demos + 10)."""
+
+
+def _run_episode(env, seed: int, horizon: int, tail: int) -> tuple[Episode | None, int]:
+    """Roll out the expert from ``seed``; returns (episode or None if it failed, steps)."""
+    obs = env.reset(seed)
+    frames, proprio, state, actions = [], [], [], []
+    success_at = -1
+    for t in range(horizon):
+        a = env.expert_action()
+        frames.append(obs["images"])
+        proprio.append(obs["proprio"])
+        state.append(obs["state"])
+        actions.append(a)
+        obs, ok, _ = env.step(a)
+        if ok and success_at < 0:
+            success_at = t
+        if success_at >= 0 and t >= success_at + tail:
+            break
+    steps = len(actions)
+    if success_at < 0:
+        return None, steps
+    images = {cam: np.stack([f[cam] for f in frames]) for cam in frames[0]}
+    ep = Episode(actions=np.stack(actions).astype(np.float32), instruction=env.task.instruction, images=images,
+                 proprio=np.stack(proprio), state=np.stack(state), task=env.task.name,
+                 meta={"seed": int(seed), "success_step": int(success_at), "camera": env.camera})
+    return ep, steps
+
+
+def _task_jobs(cfg: CollectConfig, suite, existing: list[dict]) -> list[dict]:
+    jobs = []
+    for task in cfg.tasks:
+        mine = [e for e in existing if e["task"] == task]
+        need = cfg.demos - len(mine)
+        start = max((int(e["meta"]["seed"]) for e in mine), default=-1) + 1
+        if need > 0:
+            jobs.append({"task": task, "need": need, "start": start,
+                         "max_attempts": cfg.max_attempts or 3 * cfg.demos + 10,
+                         "horizon": suite.task(task).horizon})
+    return jobs
+
+
+def _work(cfg: CollectConfig, job: dict, emit) -> None:
+    """Collect one task's missing demos; ``emit(kind, payload)`` reports each attempt."""
+    suite = get_suite(cfg.suite)
+    env = suite.make_env(job["task"], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera)
+    try:
+        got, seed = 0, job["start"]
+        while got < job["need"] and seed < job["max_attempts"]:
+            t0 = time.perf_counter()
+            ep, steps = _run_episode(env, demo_seed(seed), job["horizon"], cfg.tail)
+            emit("ep" if ep is not None else "fail",
+                 {"task": job["task"], "seed": seed, "steps": steps, "secs": time.perf_counter() - t0, "episode": ep})
+            got += ep is not None
+            seed += 1
+    finally:
+        env.close()
+    emit("done", {"task": job["task"], "got": got, "need": job["need"]})
+
+
+def _worker_main(cfg: CollectConfig, jobs: "mp.Queue", results: "mp.Queue") -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        while True:
+            job = jobs.get()
+            if job is None:
+                return
+            _work(cfg, job, lambda kind, payload: results.put((kind, payload)))
+    except BaseException as e:  # noqa: BLE001  report to the writer, which turns it into a message
+        results.put(("error", {"message": f"{type(e).__name__}: {e}", "user": isinstance(e, (SuiteError,))
+                               or type(e).__name__ == "RenderBackendError"}))
+
+
+def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
+    """Collect until every task has ``cfg.demos`` demonstrations; returns a summary dict."""
+    from tqdm import tqdm
+
+    suite = get_suite(cfg.suite)
+    cfg.tasks = suite.resolve_tasks(cfg.tasks)
+    if cfg.demos < 1:
+        raise SuiteError("--demos must be >= 1")
+    if not cfg.out:
+        raise SuiteError("an output path (--out) is required")
+    # Fail fast (and clearly) on a bad camera or render backend before starting workers.
+    probe = suite.make_env(cfg.tasks[0], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera)
+    probe.close()
+    settings = {"suite": cfg.suite, "render": cfg.render, "image_size": cfg.image_size,
+                "camera_override": cfg.camera, "tail": cfg.tail}
+    info = {**settings, "fps": suite.fps, "action_meaning": suite.action_meaning,
+            "source": f"baku collect {cfg.suite} (scripted experts)", "goal_observable": True,
+            "image_orientation": "rotated 180 degrees from MuJoCo's buffer (physically correct)",
+            "seeds": "demo seeds per task: 0, 1, 2, ... (range [0, 1e6)); evaluation uses [1e9, 1e9 + 1e6)",
+            "tasks_info": {t: asdict(suite.task(t)) for t in cfg.tasks}}
+    writer = DatasetWriter(cfg.out, meta=None)
+    old = writer.meta.get("info", {})
+    clash = {k: (old[k], settings[k]) for k in SETTINGS_KEYS if k in old and old[k] != settings[k]}
+    if clash:
+        raise SuiteError(f"{cfg.out} was collected with different settings "
+                         f"({', '.join(f'{k}: {a!r} there, {b!r} now' for k, (a, b) in clash.items())}); "
+                         "use the same settings or another --out")
+    writer = DatasetWriter(cfg.out, meta={**info, "tasks_info": {**old.get("tasks_info", {}), **info["tasks_info"]}})
+    existing = writer.episode_metas()
+    jobs = _task_jobs(cfg, suite, existing)
+    stats = {t: {"attempts": 0, "successes": 0, "steps": 0} for t in cfg.tasks}
+    for e in existing:  # earlier runs: attempts = seeds 0..last kept
+        if e["task"] in stats:
+            s = stats[e["task"]]
+            s["successes"] += 1
+            s["attempts"] = max(s["attempts"], int(e["meta"]["seed"]) + 1)
+    total = sum(j["need"] for j in jobs)
+    bar = tqdm(total=total, desc=f"collect {cfg.suite}", unit="demo", disable=not progress, dynamic_ncols=True)
+    t_start, frames, render_secs = time.perf_counter(), 0, 0.0
+    short: list[str] = []
+
+    def handle(kind: str, p: dict) -> None:
+        nonlocal frames, render_secs
+        if kind == "error":
+            raise (SuiteError if p.get("user") else RuntimeError)(p["message"])
+        s = stats[p["task"]]
+        if kind in ("ep", "fail"):
+            s["attempts"] = max(s["attempts"], p["seed"] + 1)
+            s["steps"] += p["steps"]
+            frames += p["steps"]
+            render_secs += p["secs"]
+        if kind == "ep":
+            writer.add(p["episode"])
+            s["successes"] += 1
+            bar.update(1)
+            bar.set_postfix(task=p["task"][:20], steps_s=f"{frames / max(render_secs, 1e-9):.0f}")
+        elif kind == "done" and p["got"] < p["need"]:
+            short.append(f"{p['task']} ({p['got']}/{p['need']} new)")
+
+    try:
+        if cfg.workers <= 1 or len(jobs) <= 1:
+            for job in jobs:
+                _work(cfg, job, handle)
+        else:
+            _run_parallel(cfg, jobs, handle)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t_start
+    expert = {t: {**s, "success_rate": s["successes"] / s["attempts"] if s["attempts"] else None}
+              for t, s in stats.items()}
+    writer = DatasetWriter(cfg.out, meta={"expert": {**old.get("expert", {}), **expert}})
+    path = writer.close()
+    return {"path": str(path), "episodes": len(writer), "expert": expert, "short": short, "wall_s": wall,
+            "frames": frames, "steps_per_s": frames / wall if wall > 0 else 0.0}
+
+
+def _run_parallel(cfg: CollectConfig, jobs: list[dict], handle) -> None:
+    ctx = mp.get_context("spawn")  # fresh interpreters: no GL context or torch state inherited
+    job_q, res_q = ctx.Queue(), ctx.Queue()
+    n = min(cfg.workers, len(jobs))
+    for job in sorted(jobs, key=lambda j: -j["need"] * j["horizon"]):  # longest first: better packing
+        job_q.put(job)
+    for _ in range(n):
+        job_q.put(None)
+    procs = [ctx.Process(target=_worker_main, args=(cfg, job_q, res_q), daemon=True) for _ in range(n)]
+    for p in procs:
+        p.start()
+    try:
+        done = 0
+        while done < len(jobs):
+            try:
+                kind, payload = res_q.get(timeout=5.0)
+            except queue.Empty:
+                if not any(p.is_alive() for p in procs):
+                    raise RuntimeError("all collection workers exited unexpectedly") from None
+                continue
+            handle(kind, payload)
+            done += kind == "done"
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join(timeout=5)
