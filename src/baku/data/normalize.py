@@ -24,7 +24,7 @@ def compute_stats(store) -> dict[str, dict[str, list[float]]]:
                 continue
             x = store.read(i, key).astype(np.float64)
             if key not in acc:
-                acc[key] = [x.min(0), x.max(0), x.sum(0), (x * x).sum(0), 0]
+                acc[key] = [x.min(0), x.max(0), np.zeros(x.shape[1]), np.zeros(x.shape[1]), 0]
             a = acc[key]
             a[0] = np.minimum(a[0], x.min(0))
             a[1] = np.maximum(a[1], x.max(0))

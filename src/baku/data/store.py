@@ -183,7 +183,10 @@ class DatasetWriter:
                 np.save(f, np.ascontiguousarray(arr))
                 f.flush()
                 os.fsync(f.fileno())
-        os.rename(tmp, self.root / "episodes" / f"{ep_id:06d}")
+        final = self.root / "episodes" / f"{ep_id:06d}"
+        if final.exists():  # renamed into place by a write killed before its index update: not committed
+            shutil.rmtree(final)
+        os.rename(tmp, final)
         if self.meta["keys"] is None:
             self.meta["keys"] = {k: _spec_of(k, v) for k, v in arrays.items()}
             _atomic_write_json(self.root / "meta.json", self.meta)

@@ -56,6 +56,12 @@ class ActionHead(nn.Module):
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor, action_dim: int) -> torch.Tensor:
-    """Mean of per-element values x [B, T, q*A] over unpadded elements (mask [B, T, q])."""
+    """Mean of per-element values x [B, T, q*A] with padded elements (mask [B, T, q] False) zeroed.
+
+    The denominator is the number of element slots, not of valid ones: the loss of a batch is
+    then a plain sum over samples, so N DDP ranks averaging their gradients compute exactly the
+    gradient of one process on the whole batch (a per-rank valid count would not), and a
+    padded step contributes nothing.
+    """
     m = mask.to(x.dtype).repeat_interleave(action_dim, dim=-1)
-    return (x * m).sum() / m.sum().clamp_min(1.0)
+    return (x * m).sum() / m.numel()

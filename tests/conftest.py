@@ -1,0 +1,42 @@
+"""Shared fixtures: a toy dataset and a tiny trained checkpoint, built once per test session."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+
+TINY = ["train.progress=false", "train.log_every=10"]
+
+
+@pytest.fixture(scope="session")
+def toy_dataset(tmp_path_factory):
+    from baku.data.synthetic import make_toy_dataset
+
+    return make_toy_dataset(tmp_path_factory.mktemp("data") / "toy", episodes_per_task=12, image_size=32)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(toy_dataset, tmp_path_factory):
+    """A run directory trained for a few hundred steps on the toy dataset (follows instructions)."""
+    from baku.config import apply_overrides, preset
+    from baku.train.loop import train
+
+    out = tmp_path_factory.mktemp("runs")
+    cfg = apply_overrides(preset("tiny"), [f"data.path={toy_dataset}", f"train.out_dir={out}",
+                                           "train.run_name=tiny", "train.steps=250", *TINY])
+    return train(cfg)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_run):
+    from baku.train.checkpoint import resolve
+
+    return resolve(tiny_run)

@@ -1,0 +1,77 @@
+"""The BAKU network: the reference's parameter counts, token layout, shapes through every option."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from baku.config import apply_overrides, preset
+from baku.models.baku import BakuModel, ModelSpec, param_counts
+
+
+def _stats(A, P=0):
+    s = {"actions": {k: [0.0] * A for k in ("min", "mean")} | {k: [1.0] * A for k in ("max", "std")}}
+    if P:
+        s["proprio"] = {k: [0.0] * P for k in ("min", "mean")} | {k: [1.0] * P for k in ("max", "std")}
+    return s
+
+
+def test_parameter_counts_match_reference():
+    """Reference (block_size 65): Meta-World 8,506,984; LIBERO 8,782,470; vision 1,372,736; GPT 6,532,096."""
+    mw = BakuModel(apply_overrides(preset("metaworld"), ["model.block_size=65"]),
+                   ModelSpec(cameras=["corner"], action_dim=4), _stats(4))
+    c = param_counts(mw)
+    assert c["vision"] == 1_372_736 and c["trunk"] == 6_532_096 and c["language"] == 459_776
+    assert c["head"] == 141_864 and c["total"] == 8_506_984
+    lib = BakuModel(apply_overrides(preset("libero"), ["model.block_size=65"]),
+                    ModelSpec(cameras=["agentview", "eye_in_hand"], action_dim=7, proprio_dim=9), _stats(7, 9))
+    c = param_counts(lib)
+    assert c["proprio"] == 267_776 and c["head"] == 149_574 and c["total"] == 8_782_470
+    # Derived block size: Meta-World needs 3 tokens [lang, pixels, ACT], not 65.
+    derived = BakuModel(preset("metaworld"), ModelSpec(cameras=["corner"], action_dim=4), _stats(4))
+    assert derived.trunk.block_size == 3 and param_counts(derived)["total"] == 8_506_984 - 62 * 256
+
+
+@pytest.mark.parametrize("opts", [[], ["data.history=3"], ["model.film=false"], ["model.separate_encoders=true"],
+                                  ["model.language=false"], ["data.use_proprio=false"]])
+def test_shapes_through_options(opts):
+    cfg = apply_overrides(preset("tiny"), opts)
+    spec = ModelSpec(cameras=["a", "b"], action_dim=3, proprio_dim=2, image_size=32, instructions=["x", "y"])
+    m = BakuModel(cfg, spec, _stats(3, 2))
+    B, T, q = 2, cfg.data.history, cfg.data.chunk
+    batch = {"images": torch.randint(0, 255, (B, T, 2, 32, 32, 3), dtype=torch.uint8),
+             "proprio": torch.randn(B, T, 2), "instruction": torch.tensor([0, 1]),
+             "actions": torch.rand(B, T, q, 3) * 2 - 1, "action_mask": torch.ones(B, T, q, dtype=torch.bool)}
+    assert m.features(*m._inputs(batch)).shape == (B, T, cfg.model.hidden_dim)
+    out = m.loss(batch)
+    out["loss"].backward()
+    assert torch.isfinite(out["loss"])
+    assert m.predict(batch).shape == (B, q, 3)
+    n_tok = int(cfg.model.language) + T * (2 + int(cfg.data.use_proprio) + 1)
+    assert m.trunk.block_size == n_tok
+
+
+def test_masked_targets_do_not_change_the_loss():
+    cfg = preset("tiny")
+    m = BakuModel(cfg, ModelSpec(cameras=["a"], action_dim=2, image_size=32, instructions=["x"]), _stats(2)).eval()
+    q = cfg.data.chunk
+    mask = torch.ones(1, 1, q, dtype=torch.bool)
+    mask[..., -2:] = False
+    batch = {"images": torch.zeros(1, 1, 1, 32, 32, 3, dtype=torch.uint8), "instruction": torch.tensor([0]),
+             "actions": torch.zeros(1, 1, q, 2), "action_mask": mask}
+    a = m.loss(batch)["loss"]
+    batch["actions"][..., -2:, :] = 0.9
+    assert torch.allclose(a, m.loss(batch)["loss"])
+    batch["actions"][..., 0, :] = 0.9
+    assert not torch.allclose(a, m.loss(batch)["loss"])
+
+
+def test_causal_trunk_ignores_future_tokens():
+    from baku.models.trunk import GPTTrunk
+
+    g = GPTTrunk(8, 16, 2, 2, 0.0, 6).eval()
+    x = torch.randn(1, 6, 8)
+    y = x.clone()
+    y[:, 4:] += 1
+    assert torch.allclose(g(x)[:, :4], g(y)[:, :4], atol=1e-6)
+    assert not torch.allclose(g(x)[:, 4:], g(y)[:, 4:])

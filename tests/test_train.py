@@ -1,0 +1,132 @@
+"""Training end to end on the toy task: instruction following, checkpoint round trip, exact resume, DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from baku.config import apply_overrides, preset
+from baku.data.synthetic import INSTRUCTIONS, render_block
+from baku.policy import ObservationError, Policy
+from baku.train.checkpoint import load_weights
+from baku.train.loop import train
+
+from conftest import TINY
+
+
+def _obs(x: float, instr):
+    n = len(instr)
+    return {"images": {"front": render_block(np.full(n, x), 32)},
+            "proprio": np.tile(np.array([[x, 1 - x]], np.float32), (n, 1)), "instruction": instr}
+
+
+def test_policy_follows_the_instruction(tiny_checkpoint, tiny_run):
+    """Same observation, opposite instructions -> opposite first action component."""
+    log = [json.loads(line) for line in open(tiny_run / "log.jsonl")]
+    assert log[-1]["loss"] < 0.5 * log[0]["loss"]  # the loss falls
+    pol = Policy.from_checkpoint(tiny_checkpoint)
+    for x in (0.4, 0.5, 0.6):
+        chunk = pol.predict_chunk(_obs(x, [INSTRUCTIONS["left"], INSTRUCTIONS["right"]]))
+        left, right = chunk[0, 0, 0], chunk[1, 0, 0]
+        assert left < -0.25 and right > 0.25, (x, left, right)
+
+
+def test_checkpoint_round_trip_same_actions(tiny_checkpoint):
+    a, b = Policy.from_checkpoint(tiny_checkpoint), Policy.from_checkpoint(tiny_checkpoint)
+    obs = _obs(0.45, [INSTRUCTIONS["left"]] * 3)
+    a.reset(num_envs=3)
+    b.reset(num_envs=3)
+    for _ in range(5):
+        np.testing.assert_array_equal(a.act(obs), b.act(obs))
+    weights = load_weights(tiny_checkpoint)
+    assert all(torch.equal(weights[k], v) for k, v in a.model.state_dict().items())
+
+
+def test_policy_rejects_bad_observations(tiny_checkpoint):
+    pol = Policy.from_checkpoint(tiny_checkpoint, allow_new_instructions=False)
+    good = _obs(0.5, [INSTRUCTIONS["left"]])
+    with pytest.raises(ObservationError, match="images.front"):
+        pol.act({**good, "images": {}})
+    with pytest.raises(ObservationError, match="32x32"):
+        pol.act({**good, "images": {"front": np.zeros((1, 16, 16, 3), np.uint8)}})
+    with pytest.raises(ObservationError, match="proprio"):
+        pol.act({**good, "proprio": np.zeros((1, 5), np.float32)})
+    with pytest.raises(ObservationError, match="not one this policy was trained on"):
+        pol.act({**good, "instruction": ["dance"]})
+
+
+def _cfg(data, out, name, steps, extra=()):
+    return apply_overrides(preset("tiny"), [f"data.path={data}", f"train.out_dir={out}", f"train.run_name={name}",
+                                           f"train.steps={steps}", "model.dropout=0.1", "train.save_every=1000",
+                                           *TINY, *extra])
+
+
+def test_resume_continuity(toy_dataset, tmp_path):
+    """N steps in one go == N/2, stop, resume N/2 (weights, optimizer, RNG, data stream)."""
+    extra = ("train.ema=0.9", "train.schedule=cosine", "train.warmup_steps=3", "train.grad_clip=1.0")
+    straight = train(_cfg(toy_dataset, tmp_path, "straight", 16, extra))
+    half = train(_cfg(toy_dataset, tmp_path, "half", 16, extra), max_steps=8)
+    assert (half / "checkpoints" / "latest").read_text() == "step_00000008"
+    from baku.config import from_dict
+
+    resumed = train(from_dict(json.loads((half / "config.json").read_text())), resume=half)
+    a, b = load_weights(straight), load_weights(resumed)
+    assert (half / "checkpoints" / "latest").read_text() == "step_00000016"
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    steps = [json.loads(line)["step"] for line in open(resumed / "log.jsonl")]
+    assert steps == [8, 10, 16]  # logs continue in the same file
+
+
+def test_bad_dataset_is_refused_before_training(toy_dataset, tmp_path):
+    import shutil
+
+    from baku.data import DatasetError
+
+    bad = tmp_path / "bad"
+    shutil.copytree(toy_dataset, bad)
+    actions = bad / "episodes" / "000003" / "actions.npy"
+    a = np.load(actions)
+    a[2, 0] = np.nan
+    np.save(actions, a)
+    before = sorted(p.name for p in bad.rglob("*"))
+    with pytest.raises(DatasetError, match="episode 3.*'actions' contains NaN"):
+        train(_cfg(bad, tmp_path, "bad", 5))
+    assert sorted(p.name for p in bad.rglob("*")) == before and not (tmp_path / "bad" / "checkpoints").exists()
+    np.save(actions, np.zeros((len(a), 5), np.float32))
+    with pytest.raises(DatasetError, match="episode 3.*action dimension"):
+        train(_cfg(bad, tmp_path, "bad2", 5))
+
+
+@pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed unavailable")
+def test_ddp_two_processes_match_one(toy_dataset, tmp_path):
+    """2 gloo ranks x 8 samples == 1 process x 16 samples (same global batch), within tolerance."""
+    common = [f"data.path={toy_dataset}", f"train.out_dir={tmp_path}", "train.steps=4", "train.batch_size=16",
+              "model.dropout=0.0", "train.precision=fp32", "train.progress=false", "train.threads=1"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517"]
+    r = subprocess.run(torchrun + ["-m", "baku", "train", "tiny", *common, "train.run_name=ddp"], env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = subprocess.run([sys.executable, "-m", "baku", "train", "tiny", *common, "train.run_name=one"], env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    a, b = load_weights(tmp_path / "ddp"), load_weights(tmp_path / "one")
+    from baku.train.build import build
+
+    torch.manual_seed(0)  # the trainer's initialization
+    init = build(apply_overrides(preset("tiny"), common), embed_text=False).model.state_dict()
+    num = den = 0.0
+    for k in a:
+        if a[k].dtype.is_floating_point and "instr_emb" not in k and "normalizer" not in k:
+            d_ddp, d_one = a[k] - init[k], b[k] - init[k]
+            num += float(((d_ddp - d_one) ** 2).sum())
+            den += float((d_one ** 2).sum())
+    # Same samples, same loss normalization: only float summation order differs. Stated tolerance 1%.
+    assert den > 0 and (num / den) ** 0.5 < 0.01, (num / den) ** 0.5
