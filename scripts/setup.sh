@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Idempotent set-up: Debian packages for headless GL, a virtual environment, torch==2.13.0 first
+# (any other torch requirement would pull a multi-GB CUDA build), then baku with its extras and the
+# torch-free client. Re-running it is cheap: each step is skipped when already done.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${BAKU_VENV:-.venv}
+PY=${PYTHON:-python3}
+EXTRAS=${BAKU_EXTRAS:-metaworld,dev}
+
+need_apt=()
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 ffmpeg; do
+  dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
+done
+if [ ${#need_apt[@]} -gt 0 ]; then
+  echo "[setup] installing Debian packages: ${need_apt[*]}"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}" >/dev/null
+fi
+
+[ -x "$VENV/bin/python" ] || { echo "[setup] creating $VENV"; $PY -m venv "$VENV"; }
+PIP="$VENV/bin/python -m pip --disable-pip-version-check -q"
+stamp="$VENV/.baku-setup"
+want="$(cat pyproject.toml clients/python/pyproject.toml 2>/dev/null | sha256sum | cut -c1-16) $EXTRAS"
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
+  echo "[setup] environment up to date ($VENV)"
+  exit 0
+fi
+"$VENV/bin/python" -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '2.13.0')" 2>/dev/null \
+  || { echo "[setup] installing torch==2.13.0 (CPU build)"; $PIP install torch==2.13.0; }
+echo "[setup] installing baku[$EXTRAS]"
+$PIP install -e ".[$EXTRAS]"
+[ -f clients/python/pyproject.toml ] && $PIP install -e clients/python
+"$VENV/bin/python" -c "import torch; assert torch.__version__.startswith('2.13.0'), torch.__version__"
+echo "$want" > "$stamp"
+echo "[setup] done ($VENV)"
