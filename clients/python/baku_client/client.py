@@ -20,6 +20,7 @@ Typical use::
 
 from __future__ import annotations
 
+import inspect
 import time
 from typing import Any
 
@@ -28,6 +29,11 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 from websockets.sync.client import ClientConnection, connect
 
 from baku_client import protocol as P
+
+# websockets >= 16 warns unless connect() is told it is used without a context manager; >= 15 would
+# route through an HTTP proxy from the environment by default, which a robot's LAN link must not do.
+_PARAMS = inspect.signature(connect).parameters
+_CONNECT_KW = {k: v for k, v in (("legacy", True), ("proxy", None)) if k in _PARAMS}
 
 
 class PolicyError(RuntimeError):
@@ -97,7 +103,7 @@ class PolicyClient:
             time.sleep(wait)
         try:
             ws = connect(self.url, open_timeout=self.connect_timeout, close_timeout=1.0,
-                         max_size=self.max_message_bytes, compression=None)
+                         max_size=self.max_message_bytes, compression=None, **_CONNECT_KW)
         except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as e:
             self._last_failure = time.monotonic()
             raise PolicyUnavailable(f"cannot connect to {self.url}: {type(e).__name__}: {e}") from None

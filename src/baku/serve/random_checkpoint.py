@@ -37,10 +37,12 @@ def write_dummy_dataset(path, cameras: list[str], image_size: int, proprio_dim: 
 
 def random_checkpoint(out_dir, preset_name: str = "tiny", cameras: list[str] | None = None, image_size: int = 32,
                       proprio_dim: int = 2, action_dim: int = 2, overrides: list[str] | None = None,
-                      instructions=DEFAULT_INSTRUCTIONS, seed: int = 0) -> Path:
+                      instructions=DEFAULT_INSTRUCTIONS, seed: int = 0, data: str | None = None) -> Path:
     """Write ``out_dir/{data,run}`` and return the checkpoint folder of a random-weight model.
 
     preset_name: a config preset ("tiny", "metaworld", "xarm", ...); overrides: extra ``key=value``.
+    data: an existing dataset to take the layout from (cameras, image size, dims, instructions)
+    instead of writing a dummy one; the size arguments are then ignored.
     """
     import torch
 
@@ -49,7 +51,13 @@ def random_checkpoint(out_dir, preset_name: str = "tiny", cameras: list[str] | N
 
     out = Path(out_dir)
     cameras = list(cameras or ["front"])
-    data = write_dummy_dataset(out / "data", cameras, image_size, proprio_dim, action_dim, instructions, seed=seed)
+    if data is None:
+        data = write_dummy_dataset(out / "data", cameras, image_size, proprio_dim, action_dim, instructions, seed=seed)
+    else:
+        from baku.data.store import EpisodeStore
+
+        store = EpisodeStore(data)
+        image_size = store.keys[f"images.{store.cameras[0]}"]["shape"][0]
     cfg = apply_overrides(preset(preset_name), [f"data.path={data}", f"model.image_size={image_size}",
                                                 "data.val_fraction=0", f"train.seed={seed}", *(overrides or [])])
     torch.manual_seed(seed)

@@ -1,0 +1,220 @@
+"""The policy server in its own process, driven by the real client: round trip, every malformed-message
+kind, a fuzz run, token refusal, size limit, and per-connection ensembling state."""
+
+from __future__ import annotations
+
+import threading
+
+import msgpack
+import numpy as np
+import pytest
+
+from baku_client import PolicyClient, PolicyError
+from baku_client import protocol as P
+
+TOKEN = "s3cret-token"
+CAMS, SIZE, PDIM, ADIM, CHUNK = ["front", "wrist"], 32, 8, 7, 4
+KNOWN = "reach the red cube"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    from baku.serve.random_checkpoint import random_checkpoint
+
+    return random_checkpoint(tmp_path_factory.mktemp("serve"), cameras=CAMS, image_size=SIZE, proprio_dim=PDIM,
+                             action_dim=ADIM)
+
+
+@pytest.fixture(scope="module")
+def server(checkpoint):
+    from baku.serve.process import ServerProcess
+
+    # 64 KiB limit: a valid request is ~7 KiB, so "oversized" is cheap to produce.
+    with ServerProcess(checkpoint, "--token", TOKEN, "--no-new-instructions", "--max-message-mb", "0.0625") as srv:
+        yield srv
+
+
+def obs(seed: int = 0, instruction: str = KNOWN) -> dict:
+    rng = np.random.default_rng(seed)
+    return {"images": {c: rng.integers(0, 255, (SIZE, SIZE, 3), dtype=np.uint8) for c in CAMS},
+            "proprio": rng.normal(size=PDIM).astype(np.float32), "instruction": instruction}
+
+
+@pytest.fixture()
+def client(server):
+    with PolicyClient(server.url, token=TOKEN, timeout=10) as c:
+        yield c
+
+
+def test_handshake_returns_policy_metadata(client):
+    m = client.metadata
+    assert m["cameras"] == CAMS and m["image_size"] == SIZE and m["proprio_dim"] == PDIM
+    assert m["action_dim"] == ADIM and m["chunk"] == CHUNK and m["control_hz"] == 10.0
+    assert KNOWN in m["instructions"] and m["protocol"] == P.PROTOCOL_VERSION
+    assert m["accepts_new_instructions"] is False and "jpeg" in m["image_encodings"]
+
+
+def test_round_trip_raw_and_jpeg(server):
+    raw = PolicyClient(server.url, token=TOKEN, timeout=10)
+    out = raw.infer(obs(1), return_chunk=True)
+    assert out["action"].shape == (ADIM,) and out["action"].dtype == np.float32
+    assert out["chunk"].shape == (CHUNK, ADIM) and np.isfinite(out["chunk"]).all()
+    assert np.allclose(out["action"], out["chunk"][0], atol=1e-5)  # first step: nothing to ensemble with
+    assert set(out["timing"]) == {"decode_ms", "queue_ms", "infer_ms", "server_ms"} and out["rtt_ms"] > 0
+    assert out["step"] == 1
+    jpg = PolicyClient(server.url, token=TOKEN, timeout=10, jpeg_quality=95)
+    flat = obs(1)
+    flat["images"] = {c: np.full((SIZE, SIZE, 3), 120, np.uint8) for c in CAMS}  # JPEG-exact content
+    a, b = raw, jpg
+    a.reset()
+    assert np.allclose(a.infer(flat)["action"], b.infer(flat)["action"], atol=1e-4)
+    raw.close(), jpg.close()
+
+
+def _arr(dtype="float32", shape=(PDIM,), data=None):
+    d = np.zeros(shape, dtype if dtype in P.DTYPES else "float32")
+    return {P.ARRAY_TAG: 1, "dtype": dtype, "shape": list(shape), "data": d.tobytes() if data is None else data}
+
+
+def _infer(**obs_changes) -> bytes:
+    o = P.encode_obs(obs(2))
+    for k, v in obs_changes.items():
+        if "." in k:
+            top, sub = k.split(".")
+            if v is None:
+                o[top].pop(sub)
+            else:
+                o[top][sub] = v
+        elif v is None:
+            o.pop(k)
+        else:
+            o[k] = v
+    return P.pack(P.infer(99, o))
+
+
+MALFORMED = {
+    "garbage bytes": (b"\xc1\xff\x00garbage", "bad_encoding", "msgpack"),
+    "text frame": ("hello there", "bad_encoding", "text frame"),
+    "not a map": (msgpack.packb([1, 2, 3]), "bad_request", "map"),
+    "missing type": (msgpack.packb({"id": 1}), "bad_request", "'type'"),
+    "unknown type": (msgpack.packb({"type": "explode", "id": 1}), "bad_request", "explode"),
+    "missing id": (msgpack.packb({"type": "infer", "obs": {}}), "bad_request", "'id'"),
+    "missing obs": (msgpack.packb({"type": "infer", "id": 3}), "bad_request", "'obs'"),
+    "second hello": (P.pack(P.hello(TOKEN)), "bad_request", "hello"),
+    "bad return_chunk": (P.pack({**P.infer(4, P.encode_obs(obs())), "return_chunk": "yes"}), "bad_request",
+                         "return_chunk"),
+    "unknown array dtype": (_infer(proprio=_arr("object")), "bad_encoding", "dtype"),
+    "array bytes mismatch": (_infer(proprio=_arr(data=b"\x00" * 5)), "bad_encoding", "bytes"),
+    "bad array shape field": (_infer(proprio={**_arr(), "shape": "eight"}), "bad_encoding", "shape"),
+    "missing camera": (_infer(**{"images.wrist": None}), "bad_observation", "images.wrist"),
+    "unknown camera": (_infer(**{"images.belly": np.zeros((SIZE, SIZE, 3), np.uint8)}), "bad_observation",
+                       "images.belly"),
+    "image wrong size": (_infer(**{"images.front": np.zeros((16, 16, 3), np.uint8)}), "bad_observation",
+                         "images.front"),
+    "image wrong dtype": (_infer(**{"images.front": np.zeros((SIZE, SIZE, 3), np.float32)}), "bad_observation",
+                          "uint8"),
+    "image not an array": (_infer(**{"images.front": "pixels"}), "bad_observation", "images.front"),
+    "corrupt jpeg": (_infer(**{"images.front": {P.JPEG_TAG: 1, "data": b"\xff\xd8notjpeg"}}), "bad_encoding",
+                     "JPEG"),
+    "jpeg wrong size": (_infer(**{"images.front": P.encode_jpeg(np.zeros((20, 24, 3), np.uint8))}),
+                        "bad_observation", "20x24"),
+    "missing proprio": (_infer(proprio=None), "bad_observation", "proprio"),
+    "proprio wrong dim": (_infer(proprio=np.zeros(3, np.float32)), "bad_observation", "proprio"),
+    "proprio NaN": (_infer(proprio=np.full(PDIM, np.nan, np.float32)), "bad_observation", "NaN"),
+    "proprio string": (_infer(proprio="up"), "bad_observation", "proprio"),
+    "instruction not text": (_infer(instruction=7), "bad_observation", "instruction"),
+    "unknown instruction": (_infer(instruction="juggle the cubes"), "bad_observation", "juggle"),
+    "unknown obs key": (_infer(propriocepton=[1.0]), "bad_observation", "propriocepton"),
+    "batched obs": (_infer(proprio=np.zeros((2, PDIM), np.float32)), "bad_observation", "proprio"),
+    "oversized": (P.pack({"type": "ping", "id": 5, "pad": b"\x00" * 100_000}), "too_large", "exceeds"),
+}
+
+
+@pytest.mark.parametrize("kind", list(MALFORMED))
+def test_malformed_message_gets_error_reply_and_server_keeps_serving(client, kind):
+    frame, code, words = MALFORMED[kind]
+    reply = client.send_raw(frame)
+    assert reply["type"] == "error" and reply["code"] == code, reply
+    assert words.lower() in reply["message"].lower(), reply["message"]
+    assert reply["fatal"] is False
+    out = client.infer(obs(3))  # the same connection still works
+    assert out["action"].shape == (ADIM,)
+
+
+def test_fuzz_thousands_of_random_messages(server):
+    rng = np.random.default_rng(0)
+    c = PolicyClient(server.url, token=TOKEN, timeout=10)
+    valid = _infer()
+    atoms = [None, True, 0, -1, 2 ** 40, 1.5, float("nan"), "", "infer", "images", b"\x00" * 4, [], {}]
+
+    def rand_obj(depth=0):
+        r = rng.integers(0, 4 if depth < 3 else 1)
+        if r == 0:
+            return atoms[rng.integers(len(atoms))]
+        if r == 1:
+            return [rand_obj(depth + 1) for _ in range(rng.integers(0, 4))]
+        keys = ["type", "id", "obs", "images", "proprio", "instruction", "front", P.ARRAY_TAG, P.JPEG_TAG, "dtype",
+                "shape", "data"]
+        return {keys[rng.integers(len(keys))]: rand_obj(depth + 1) for _ in range(rng.integers(0, 4))}
+
+    kinds = {"action": 0, "error": 0, "pong": 0, "reset": 0}
+    for i in range(3000):
+        r = i % 3
+        if r == 0:
+            frame = rng.bytes(int(rng.integers(1, 64)))
+        elif r == 1:
+            obj = rand_obj()
+            if isinstance(obj, dict) and rng.random() < 0.5:
+                obj["type"] = ["infer", "reset", "ping", "hello"][rng.integers(4)]
+                obj["id"] = int(i)
+            frame = msgpack.packb(obj, use_bin_type=True)
+        else:  # a valid request with a few corrupted bytes
+            b = bytearray(valid)
+            # Mostly in the envelope and array headers (the first bytes), so most stay invalid and cheap.
+            for j in rng.integers(0, min(len(b), 400), int(rng.integers(1, 4))):
+                b[j] = int(rng.integers(0, 256))
+            frame = bytes(b)
+        reply = c.send_raw(frame)
+        kinds[reply["type"]] += 1
+    assert server.alive()
+    assert kinds["error"] > 1500 and kinds["action"] > 0 and sum(kinds.values()) == 3000
+    assert c.infer(obs(4))["action"].shape == (ADIM,)
+    assert "internal error" not in server.stderr()  # every bad input was caught as the client's error
+
+
+def test_token_refused(server):
+    for token in (None, "wrong"):
+        with pytest.raises(PolicyError) as e:
+            PolicyClient(server.url, token=token, timeout=10)
+        assert e.value.code == "unauthorized" and e.value.fatal
+    assert PolicyClient(server.url, token=TOKEN, timeout=10).ping() > 0
+
+
+def test_ensembling_state_isolated_between_concurrent_clients(server):
+    def run(o, steps, out, key):
+        with PolicyClient(server.url, token=TOKEN, timeout=20) as c:
+            c.reset()
+            out[key] = [c.infer(o, return_chunk=True)["action"] for _ in range(steps)]
+
+    xa, xb = obs(10), obs(11, instruction="reach the blue cube")
+    got: dict = {}
+    threads = [threading.Thread(target=run, args=(xa, 6, got, "a")),
+               threading.Thread(target=run, args=(xb, 6, got, "b"))]
+    [t.start() for t in threads]
+    [t.join(60) for t in threads]
+    ref: dict = {}
+    run(xa, 6, ref, "a")  # alone, sequentially
+    run(xb, 6, ref, "b")
+    for k in "ab":
+        assert np.allclose(np.stack(got[k]), np.stack(ref[k]), atol=1e-5), k
+    # Ensembling makes the sequence change over steps even for a constant observation: the test is not vacuous.
+    assert not np.allclose(ref["a"][0], ref["a"][3], atol=1e-4)
+    assert not np.allclose(ref["a"][3], ref["b"][3], atol=1e-4)
+
+
+def test_reset_starts_a_new_episode(client):
+    o = obs(20)
+    first = [client.infer(o)["action"] for _ in range(3)]
+    client.reset()
+    again = client.infer(o)
+    assert again["step"] == 1 and np.allclose(again["action"], first[0], atol=1e-5)
