@@ -22,7 +22,7 @@ HEADS = ["gmm", "bet", "vqbet", "diffusion"]
 def tiny_cfg(data, out, name, head, history=1, steps=3):
     cfg = apply_overrides(preset("tiny"), [f"data.path={data}", f"train.out_dir={out}", f"train.run_name={name}",
                                            f"model.head={head}", f"data.history={history}", f"train.steps={steps}",
-                                           "train.save_every=1000", *TINY])
+                                           "train.save_every=1000", "train.threads=1", *TINY])
     # Not a ModelConfig field yet (read with getattr); does not change any tensor shape, so the
     # checkpoint (which stores only ModelConfig fields) still rebuilds the same model.
     cfg.model.vqbet_vqvae_steps = 60
