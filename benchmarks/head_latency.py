@@ -1,0 +1,100 @@
+"""Inference latency of every action head inside the paper-sized Meta-World BAKU model (batch 1, CPU).
+
+Command (as run for the committed results; the 2-core machine was shared with other jobs):
+    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/head_latency.py --threads 2 --reps 30
+Machine: 2 vCPU AMD EPYC (shared), no GPU, torch 2.13.0+cpu.
+
+Model: ``preset("metaworld")`` (1 camera 84x84, no proprio, chunk 10, 4-d actions, GPT trunk
+8 layers x 256, FiLM ResNet-18 encoder) with ``model.head=<head>``, randomly initialized
+(latency does not depend on the weights or on the fitted k-means/VQ-VAE). For each head it
+times ``BakuModel.predict`` (encoder + trunk + head, fp32, inference mode) and the head alone
+on a [1, 1, 256] feature, and reports median / p90 in ms against the 100 ms control budget
+(10 Hz). The diffusion head is timed for several denoising settings (DDIM 10 is the default;
+DDPM 100 is the reference's). Prints a table and writes benchmarks/results/head_latency.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from baku.config import apply_overrides, preset
+from baku.models.baku import BakuModel, ModelSpec, param_counts
+from baku.models.text import TEXT_DIM
+
+BUDGET_MS = 100.0
+DIFFUSION = [("ddim", 10), ("ddim", 5), ("ddim", 25), ("ddpm", 100)]
+
+
+def build(head: str) -> BakuModel:
+    cfg = apply_overrides(preset("metaworld"), [f"model.head={head}"])
+    spec = ModelSpec(cameras=["corner"], action_dim=4, image_size=84, instructions=["reach the goal"], fps=10.0)
+    stats = {"actions": {"min": [-1.0] * 4, "max": [1.0] * 4, "mean": [0.0] * 4, "std": [1.0] * 4}}
+    return BakuModel(cfg, spec, stats).eval()
+
+
+def timed(fn, reps: int, warmup: int = 3) -> dict[str, float]:
+    for _ in range(warmup):
+        fn()
+    ms = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ms.append((time.perf_counter() - t0) * 1e3)
+    ms.sort()
+    return {"median_ms": statistics.median(ms), "p90_ms": ms[int(0.9 * (len(ms) - 1))], "min_ms": ms[0]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=30)
+    ap.add_argument("--heads", default="mlp,gmm,bet,vqbet,diffusion")
+    ap.add_argument("--out", default="benchmarks/results/head_latency.json")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    batch = {"images": torch.randint(0, 256, (1, 1, 1, 84, 84, 3), dtype=torch.uint8),
+             "lang": torch.randn(1, TEXT_DIM)}
+    rows = []
+    for name in args.heads.split(","):
+        model = build(name)
+        feat = torch.randn(1, 1, model.cfg.model.hidden_dim)
+        settings = DIFFUSION if name == "diffusion" else [(None, None)]
+        for sampler, steps in settings:
+            if sampler is not None:
+                model.head.sampler, model.head.inference_steps = sampler, steps
+            with torch.inference_mode():
+                full = timed(lambda: model.predict(batch), args.reps)
+                head = timed(lambda: model.head.predict(feat), args.reps)
+            label = name if sampler is None else f"diffusion ({sampler} {steps} steps)"
+            rows.append({"head": name, "setting": label, "denoising_steps": steps, "sampler": sampler,
+                         "head_params": param_counts(model)["head"], "total_params": param_counts(model)["total"],
+                         "model": full, "head_only": head, "within_budget": full["p90_ms"] < BUDGET_MS})
+            print(f"{label:32s} model {full['median_ms']:7.1f} ms (p90 {full['p90_ms']:7.1f})   "
+                  f"head {head['median_ms']:7.2f} ms   head params {rows[-1]['head_params']:>9,}", flush=True)
+    header = {"command": f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '')} .venv/bin/python "
+                         f"benchmarks/head_latency.py --threads {args.threads} --reps {args.reps}",
+              "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs, shared with "
+                         "other jobs while measured", "torch": torch.__version__, "threads": args.threads,
+              "load_average_at_start": os.getloadavg(), "batch": 1, "budget_ms": BUDGET_MS,
+              "model": "preset metaworld: 1 camera 84x84, chunk 10, action_dim 4, GPT 8x256, fp32"}
+    print(f"\n| head | model median ms | p90 ms | head only ms | within {BUDGET_MS:.0f} ms |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['setting']} | {r['model']['median_ms']:.1f} | {r['model']['p90_ms']:.1f} | "
+              f"{r['head_only']['median_ms']:.2f} | {'yes' if r['within_budget'] else 'no'} |")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"header": header, "rows": rows}, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
