@@ -68,7 +68,8 @@ def kmeans(data: np.ndarray | torch.Tensor, k: int, iters: int = 100, seed: int 
         return x[torch.arange(k) % n].clone()
     centers = _kmeanspp(x, k, gen)
     prev = None
-    bar = tqdm(range(iters), desc=f"k-means (N={n}, K={k}, D={d})", disable=not progress, leave=False)
+    # disable=None: a bar only when stderr is a terminal (no carriage-return noise in log files).
+    bar = tqdm(range(iters), desc=f"k-means (N={n}, K={k}, D={d})", disable=None if progress else True, leave=False)
     inertia = float("nan")
     for it in bar:
         idx, dist = assign(x, centers)

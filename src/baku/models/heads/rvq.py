@@ -91,7 +91,8 @@ def train_vqvae(vq: ResidualVQVAE, chunks: np.ndarray, elem_mask: np.ndarray, st
     total = torch.zeros(vq.quantizers, K, L, device=device)
     metrics: dict[str, float] = {}
     every = max(1, steps // 10)
-    bar = tqdm(range(steps), desc=f"VQ-VAE ({vq.quantizers}x{K} codes, N={n})", disable=not progress, leave=False)
+    # disable=None: a bar only when stderr is a terminal (no carriage-return noise in log files).
+    bar = tqdm(range(steps), desc=f"VQ-VAE ({vq.quantizers}x{K} codes, N={n})", disable=None if progress else True, leave=False)
     with torch.enable_grad():
         for step in bar:
             idx = torch.randint(n, (min(batch, n),), generator=gen).to(device)
