@@ -60,7 +60,7 @@ def test_round_trip_raw_and_jpeg(server):
     assert out["action"].shape == (ADIM,) and out["action"].dtype == np.float32
     assert out["chunk"].shape == (CHUNK, ADIM) and np.isfinite(out["chunk"]).all()
     assert np.allclose(out["action"], out["chunk"][0], atol=1e-5)  # first step: nothing to ensemble with
-    assert set(out["timing"]) == {"decode_ms", "queue_ms", "infer_ms", "server_ms"} and out["rtt_ms"] > 0
+    assert {"decode_ms", "queue_ms", "infer_ms", "server_ms", "batch"} == set(out["timing"]) and out["rtt_ms"] > 0
     assert out["step"] == 1
     jpg = PolicyClient(server.url, token=TOKEN, timeout=10, jpeg_quality=95)
     flat = obs(1)
@@ -191,25 +191,36 @@ def test_token_refused(server):
 
 
 def test_ensembling_state_isolated_between_concurrent_clients(server):
-    def run(o, steps, out, key):
+    """Four robots step in lock-step (so their requests are micro-batched together); each one's actions
+    must equal what it gets alone, i.e. its ensembling state is its own."""
+    observations = [obs(10), obs(11, instruction="reach the blue cube"), obs(12), obs(13)]
+    barrier = threading.Barrier(len(observations))
+    got: dict = {}
+    batches: list[int] = []
+
+    def run(i, together):
         with PolicyClient(server.url, token=TOKEN, timeout=20) as c:
             c.reset()
-            out[key] = [c.infer(o, return_chunk=True)["action"] for _ in range(steps)]
+            seq = []
+            for _ in range(6):
+                if together:
+                    barrier.wait(20)
+                out = c.infer(observations[i])
+                seq.append(out["action"])
+                batches.append(out["timing"]["batch"])
+            got[(i, together)] = np.stack(seq)
 
-    xa, xb = obs(10), obs(11, instruction="reach the blue cube")
-    got: dict = {}
-    threads = [threading.Thread(target=run, args=(xa, 6, got, "a")),
-               threading.Thread(target=run, args=(xb, 6, got, "b"))]
+    threads = [threading.Thread(target=run, args=(i, True)) for i in range(len(observations))]
     [t.start() for t in threads]
     [t.join(60) for t in threads]
-    ref: dict = {}
-    run(xa, 6, ref, "a")  # alone, sequentially
-    run(xb, 6, ref, "b")
-    for k in "ab":
-        assert np.allclose(np.stack(got[k]), np.stack(ref[k]), atol=1e-5), k
+    assert max(batches) >= 2, batches  # the requests really shared forward passes
+    for i in range(len(observations)):
+        run(i, False)  # alone, sequentially
+        assert np.allclose(got[(i, True)], got[(i, False)], atol=1e-5), i
     # Ensembling makes the sequence change over steps even for a constant observation: the test is not vacuous.
-    assert not np.allclose(ref["a"][0], ref["a"][3], atol=1e-4)
-    assert not np.allclose(ref["a"][3], ref["b"][3], atol=1e-4)
+    ref_a, ref_b = got[(0, False)], got[(1, False)]
+    assert not np.allclose(ref_a[0], ref_a[3], atol=1e-4)
+    assert not np.allclose(ref_a[3], ref_b[3], atol=1e-4)
 
 
 def test_reset_starts_a_new_episode(client):

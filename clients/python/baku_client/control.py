@@ -44,6 +44,8 @@ class LoopStats:
     missed: int = 0
     """Grid slots skipped because a step overran (each one is a control step that never happened)."""
     wall_s: float = 0.0
+    span_s: float = 0.0
+    """Time from the first step's start to the last step's start (the rate is measured over it)."""
 
     @property
     def steps(self) -> int:
@@ -51,7 +53,8 @@ class LoopStats:
 
     def summary(self) -> dict:
         return {
-            "hz": self.hz, "steps": self.steps, "achieved_hz": self.steps / self.wall_s if self.wall_s else 0.0,
+            "hz": self.hz, "steps": self.steps,
+            "achieved_hz": (self.steps - 1) / self.span_s if self.span_s > 0 else 0.0,
             "latency_p50_ms": _pct(self.latency_ms, 50), "latency_p95_ms": _pct(self.latency_ms, 95),
             "latency_p99_ms": _pct(self.latency_ms, 99), "latency_max_ms": max(self.latency_ms, default=0.0),
             "jitter_mean_ms": float(np.mean(self.jitter_ms)) if self.jitter_ms else 0.0,
@@ -97,6 +100,9 @@ class FixedRateLoop:
                     now = self.clock()
                 st.jitter_ms.append(max(0.0, now - due) * 1e3)
                 start = now
+                if k == 0:
+                    first = start
+                st.span_s = start - first
                 yield k
                 end = self.clock()
                 st.latency_ms.append((end - start) * 1e3)

@@ -1,9 +1,10 @@
 """The policy server: asyncio websockets, one Session per connection, inference off the event loop.
 
 Design choices (and why):
-- **One inference thread.** Torch already parallelizes one forward pass over the cores;
-  two concurrent forwards would only fight for them. Requests from all sessions queue for
-  that thread (``queue_ms`` in the reply says how long), while the event loop keeps
+- **One inference thread, micro-batched.** Torch already parallelizes one forward pass over
+  the cores; two concurrent forwards would only fight for them. Requests of all sessions
+  queue for that thread (``queue_ms`` in the reply says how long) and whatever is queued when
+  it becomes free runs as one batched forward (``BatchedPolicy``), while the event loop keeps
   reading, writing and answering pings/errors for every client.
 - **Decoding in a separate small pool**, so JPEG decompression of one client overlaps
   another client's forward pass (Pillow and msgpack release the GIL for the heavy part).
@@ -32,13 +33,14 @@ from websockets.exceptions import ConnectionClosed
 
 from baku.policy import Policy
 from baku.serve import protocol as P
+from baku.serve.batcher import BatchedPolicy
 from baku.serve.session import Session
 
 SERVER_NAME = "baku-serve/0.1"
 
 
 class PolicyServer:
-    """policy: the loaded Policy (its model is shared by every session).
+    """policy: the loaded Policy (every session gets a slot of it; nobody else should use it).
 
     token: shared secret every hello must carry (None = no authentication).
     max_message_bytes: largest request accepted (error reply above it).
@@ -48,18 +50,20 @@ class PolicyServer:
 
     def __init__(self, policy: Policy, token: str | None = None, max_message_bytes: int = 16 << 20,
                  max_clients: int = 64, handshake_timeout: float = 10.0, log: Callable[[str], None] | None = None,
-                 decode_threads: int = 2):
+                 decode_threads: int = 2, precision: str = "fp32", max_batch: int = 32):
         if max_message_bytes < 1024:
             raise ValueError(f"max_message_bytes={max_message_bytes} is too small for any observation")
         self.policy, self.token = policy, token or None
         self.max_message_bytes, self.max_clients = int(max_message_bytes), int(max_clients)
         self.handshake_timeout = float(handshake_timeout)
+        self.precision = precision
         self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self.sessions: dict[str, Session] = {}
-        self._infer_pool = ThreadPoolExecutor(1, thread_name_prefix="baku-infer")
+        self.batcher = BatchedPolicy(policy, max_sessions=max_clients, max_batch=max_batch, precision=precision)
         self._decode_pool = ThreadPoolExecutor(max(1, decode_threads), thread_name_prefix="baku-decode")
         self.metadata = dict(policy.describe())
-        self.metadata.update(server=SERVER_NAME, protocol=P.PROTOCOL_VERSION, image_encodings=self._encodings())
+        self.metadata.update(server=SERVER_NAME, protocol=P.PROTOCOL_VERSION, image_encodings=self._encodings(),
+                             precision=precision)
         self.port: int | None = None
         self.requests = 0
         self.errors = 0
@@ -93,7 +97,7 @@ class PolicyServer:
             self.close()
 
     def close(self) -> None:
-        self._infer_pool.shutdown(wait=False, cancel_futures=True)
+        self.batcher.shutdown()
         self._decode_pool.shutdown(wait=False, cancel_futures=True)
 
     # --- one connection ----------------------------------------------------------------------
@@ -125,7 +129,8 @@ class PolicyServer:
                 if self.token is not None and not hmac.compare_digest(
                         (msg.get("token") or "").encode(), self.token.encode()):
                     raise P.ProtocolError("unauthorized", "missing or wrong token")
-                if len(self.sessions) >= self.max_clients:
+                slot = self.batcher.open()
+                if slot is None:
                     raise P.ProtocolError("server_full", f"the server already serves {self.max_clients} clients")
             except P.ProtocolError as e:
                 await self._error(ws, e, rid)
@@ -133,7 +138,7 @@ class PolicyServer:
                     return None
                 continue
             peer = "%s:%s" % ws.remote_address[:2] if ws.remote_address else "?"
-            session = Session(self.policy, peer)
+            session = Session(self.metadata, slot, peer)
             self.sessions[session.id] = session
             await self._send(ws, {"type": "hello", "version": P.PROTOCOL_VERSION, "session": session.id,
                                   "metadata": self.metadata, "max_message_bytes": self.max_message_bytes})
@@ -155,6 +160,7 @@ class PolicyServer:
         finally:
             if session is not None:
                 self.sessions.pop(session.id, None)
+                self.batcher.close(session.slot)
                 self.log(f"session {session.id} closed after {session.requests} requests; "
                          f"{len(self.sessions)} active")
 
@@ -175,21 +181,19 @@ class PolicyServer:
             if kind == "ping":
                 return {"type": "pong", "id": rid}
             if kind == "reset":
-                await loop.run_in_executor(self._infer_pool, session.reset)
+                await loop.run_in_executor(self._decode_pool, self.batcher.reset, session.slot)
+                session.step = 0
                 return {"type": "reset", "id": rid}
             obs = await loop.run_in_executor(self._decode_pool, session.decode, msg["obs"])
             t_dec = time.perf_counter()
-            t_start = []
-
-            def work():
-                t_start.append(time.perf_counter())
-                return session.infer(obs, msg.get("return_chunk", False))
-
-            action, chunk = await loop.run_in_executor(self._infer_pool, work)
+            action, chunk, t_start, batch = await asyncio.wrap_future(
+                self.batcher.submit(session.slot, obs, msg.get("return_chunk", False)))
             t_done = time.perf_counter()
+            session.step += 1
             reply = {"type": "action", "id": rid, "action": action, "step": session.step,
-                     "timing": {"decode_ms": (t_dec - t_recv) * 1e3, "queue_ms": (t_start[0] - t_dec) * 1e3,
-                                "infer_ms": (t_done - t_start[0]) * 1e3, "server_ms": (t_done - t_recv) * 1e3}}
+                     "timing": {"decode_ms": (t_dec - t_recv) * 1e3, "queue_ms": (t_start - t_dec) * 1e3,
+                                "infer_ms": (t_done - t_start) * 1e3, "server_ms": (t_done - t_recv) * 1e3,
+                                "batch": batch}}
             if chunk is not None:
                 reply["chunk"] = chunk
             return reply

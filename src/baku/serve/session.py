@@ -1,11 +1,11 @@
-"""One connection's episode: its own Policy object (hence its own temporal-ensembling and
-history state) over the model every session shares.
+"""One connection's state: its slot in the server's BatchedPolicy and its observation decoding.
 
-A session serves one robot: observations arrive unbatched (``images: {cam: uint8[H, W, 3]}``,
+Each session owns a slot of the shared ``BatchedPolicy``, i.e. its own temporal-ensembling
+buffer and observation history, exactly as if it had a Policy of its own. A session serves
+one robot: observations arrive unbatched (``images: {cam: uint8[H, W, 3]}``,
 ``proprio: float32[P]``) and get a leading batch dimension of 1 here. ``decode`` turns a
 wire OBS map into what ``Policy.act`` takes, raising ``ProtocolError("bad_observation")``
-with a message naming the key for anything that does not fit; ``infer`` and ``reset``
-must only be called from the server's single inference thread.
+with a message naming the key for anything that does not fit.
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ import uuid
 
 import numpy as np
 
-from baku.policy import ObservationError, Policy
 from baku.serve.protocol import JpegImage, ProtocolError
 
 OBS_KEYS = ("images", "proprio", "state", "instruction", "timestamp")
@@ -45,22 +44,16 @@ def _vector(key: str, v) -> np.ndarray:
 
 
 class Session:
-    """A client's episode state. template: the server's Policy (its model and metadata are shared)."""
+    """A client's episode state. describe: the policy's metadata; slot: its BatchedPolicy slot."""
 
-    def __init__(self, template: Policy, peer: str = ""):
+    def __init__(self, describe: dict, slot: int, peer: str = ""):
         self.id = f"s{next(_counter)}-{uuid.uuid4().hex[:6]}"
-        self.peer = peer
-        # A Policy is cheap: it references the shared model and holds only this session's buffers.
-        self.policy = Policy(template.model, template.meta, device=template.device, ensemble=template.mode,
-                             ensemble_m=template.m, allow_new_instructions=template.allow_new_instructions)
-        self.policy.reset(num_envs=1)
-        d = template.describe()
-        self.cameras: list[str] = list(d["cameras"])
-        self.image_size: int = int(d["image_size"] or 0)
+        self.peer, self.slot = peer, slot
+        self.cameras: list[str] = list(describe["cameras"])
+        self.image_size: int = int(describe["image_size"] or 0)
         self.step = 0
         self.requests = 0
         self.started = time.time()
-
     # --- decoding (any thread) -----------------------------------------------------------
     def decode(self, obs: dict) -> dict:
         """Wire OBS map -> Policy.act observation with batch dimension 1."""
@@ -102,20 +95,3 @@ class Session:
                 raise _bad(f"key 'instruction' must be a string, got {type(obs['instruction']).__name__}")
             out["instruction"] = obs["instruction"]
         return out
-
-    # --- inference thread only ------------------------------------------------------------
-    def infer(self, obs: dict, return_chunk: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
-        """One step: action float32[A] (and this step's chunk float32[q, A] when asked)."""
-        try:
-            action = self.policy.act(obs)
-        except ObservationError as e:
-            raise _bad(str(e)) from None
-        self.step += 1
-        chunk = None
-        if return_chunk and self.policy.last_chunk is not None:
-            chunk = np.asarray(self.policy.last_chunk[0], np.float32)
-        return np.asarray(action[0], np.float32), chunk
-
-    def reset(self) -> None:
-        self.policy.reset(num_envs=1)
-        self.step = 0

@@ -1,0 +1,154 @@
+"""Round-trip latency of ``baku serve`` on this machine: 1, 4 and 16 concurrent robots, each at 10 Hz.
+
+    python benchmarks/serve_latency.py                      # full run, ~2-3 min on 2 cores
+    python benchmarks/serve_latency.py --quick              # fewer requests
+    python benchmarks/serve_latency.py --threads 2 --precision bf16 --out benchmarks/results/serve_latency.json
+
+Two policy sizes, the real BAKU architecture with random weights (latency does not depend on the
+weights): Meta-World-sized (1 camera 84x84, no proprio, chunk 10) and xArm-sized (4 cameras
+128x128, 8-d proprio, chunk 20). Each client is a ``baku_client.PolicyClient`` running its own
+``FixedRateLoop`` at 10 Hz (the paper's control rate) in a thread of this process; the server is a
+separate ``baku serve`` process. Frames are sent raw (uint8) or as JPEG (quality 90).
+
+Reported per setting: round trip (client send -> reply decoded) p50/p95/p99, the server's pure
+inference time (``infer_ms``) and queueing (``queue_ms``, waiting for the one inference thread),
+and missed 10 Hz deadlines. Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+MODELS = {
+    "metaworld": dict(preset_name="metaworld", cameras=["corner"], image_size=84, proprio_dim=4, action_dim=4,
+                      overrides=["data.chunk=10"]),
+    "xarm": dict(preset_name="xarm", cameras=["cam0", "cam1", "cam2", "cam3"], image_size=128, proprio_dim=8,
+                 action_dim=7, overrides=["data.chunk=20"]),
+}
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import torch
+
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
+            "platform": platform.platform(), "load_average_at_start": os.getloadavg()}
+
+
+def one_setting(url: str, meta: dict, clients: int, jpeg: bool, requests: int, hz: float) -> dict:
+    from baku_client import FixedRateLoop, PolicyClient
+
+    rng = np.random.default_rng(0)
+    size = meta["image_size"]
+    frames = {c: rng.integers(0, 255, (size, size, 3), dtype=np.uint8) for c in meta["cameras"]}
+    obs = {"images": frames, "proprio": np.zeros(meta["proprio_dim"] or 1, np.float32),
+           "instruction": meta["instructions"][0]}
+    if not meta["proprio_dim"]:
+        obs.pop("proprio")
+    results: list[dict] = []
+    lock = threading.Lock()
+    barrier = threading.Barrier(clients)
+
+    def robot(i: int):
+        c = PolicyClient(url, timeout=30, jpeg_quality=90 if jpeg else None)
+        for _ in range(3):  # warm-up (first-call allocations, JIT-free but caches)
+            c.infer(obs)
+        c.reset()
+        barrier.wait()
+        time.sleep(i / (hz * clients))  # spread the robots' phases over one period, as real robots would be
+        rtt, infer, queue, enc = [], [], [], []
+        loop = FixedRateLoop(hz)
+        for _ in loop.ticks(max_steps=requests):
+            t0 = time.perf_counter()
+            out = c.infer(obs)
+            enc.append((time.perf_counter() - t0) * 1e3 - out["rtt_ms"])
+            rtt.append(out["rtt_ms"])
+            infer.append(out["timing"]["infer_ms"])
+            queue.append(out["timing"]["queue_ms"])
+        c.close()
+        with lock:
+            results.append({"rtt": rtt, "infer": infer, "queue": queue, "encode": enc,
+                             "missed": loop.stats.missed, "overruns": loop.stats.overruns})
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in range(clients)]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    cat = lambda k: np.concatenate([r[k] for r in results])  # noqa: E731
+    rtt = cat("rtt")
+    wire = len(__import__("baku_client").protocol.pack(
+        {"obs": __import__("baku_client").protocol.encode_obs(obs, 90 if jpeg else None)}))
+    return {"clients": clients, "images": "jpeg" if jpeg else "raw", "request_bytes": wire, "n": int(rtt.size),
+            "rtt_p50_ms": float(np.percentile(rtt, 50)), "rtt_p95_ms": float(np.percentile(rtt, 95)),
+            "rtt_p99_ms": float(np.percentile(rtt, 99)), "infer_p50_ms": float(np.percentile(cat("infer"), 50)),
+            "queue_p50_ms": float(np.percentile(cat("queue"), 50)),
+            "client_encode_p50_ms": float(np.percentile(cat("encode"), 50)),
+            "missed_deadlines": int(sum(r["missed"] for r in results)),
+            "overruns": int(sum(r["overruns"] for r in results))}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", default="metaworld,xarm")
+    ap.add_argument("--clients", default="1,4,16")
+    ap.add_argument("--requests", type=int, default=40, help="requests per client per setting")
+    ap.add_argument("--quick", action="store_true", help="15 requests per client")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads of the server (1: on a shared machine more threads spin and contend)")
+    ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="server inference precision")
+    ap.add_argument("--hz", type=float, default=10.0)
+    ap.add_argument("--out", default="benchmarks/results/serve_latency.json")
+    args = ap.parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # this process only runs clients
+    from baku.serve.process import ServerProcess
+    from baku.serve.random_checkpoint import random_checkpoint
+    from baku_client import PolicyClient
+
+    requests = 15 if args.quick else args.requests
+    info = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": machine(),
+            "note": "shared machine: other engineers' jobs were running; numbers are upper bounds",
+            "server_threads": args.threads, "precision": args.precision, "hz": args.hz, "requests_per_client": requests,
+            "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
+    print(f"# {info['command']}\n# {info['machine']['cpu']}, {info['machine']['cores']} cores, torch "
+          f"{info['machine']['torch']}, server threads {args.threads}, {args.precision}; load average at start "
+          f"{info['machine']['load_average_at_start'][0]:.1f} (shared machine)")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.models.split(","):
+            ck = random_checkpoint(Path(tmp) / name, **MODELS[name])
+            with ServerProcess(ck, "--quiet", "--no-new-instructions", "--precision", args.precision,
+                               threads=args.threads) as srv:
+                meta = PolicyClient(srv.url).metadata
+                for n in (int(x) for x in args.clients.split(",")):
+                    for jpeg in (False, True):
+                        r = {"model": name, **one_setting(srv.url, meta, n, jpeg, requests, args.hz)}
+                        rows.append(r)
+                        print(f"{name:9s} {n:3d} clients {r['images']:4s} {r['request_bytes'] / 1024:7.1f} KiB  rtt "
+                              f"p50 {r['rtt_p50_ms']:7.1f}  p95 {r['rtt_p95_ms']:7.1f}  p99 {r['rtt_p99_ms']:7.1f} ms"
+                              f"  (infer {r['infer_p50_ms']:6.1f}, queue {r['queue_p50_ms']:6.1f}) missed "
+                              f"{r['missed_deadlines']}", flush=True)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({**info, "results": rows}, indent=1))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

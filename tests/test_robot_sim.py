@@ -1,0 +1,161 @@
+"""The robot adapter and simulated arm, recording, and the end-to-end loop: collect -> checkpoint -> serve
+-> control at 10 Hz, with the server and the robot in separate processes over loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from baku.data.store import EpisodeStore
+from baku.robots.record import record, run_episode
+from baku.robots.sim_arm import TASKS, SimArm
+from baku.robots.trajectory import PoseTrajectory, axis_angle_to_quat, quat_to_axis_angle
+
+SMALL = dict(cameras=("front", "wrist"), image_size=32)
+
+
+def test_sim_arm_matches_the_paper_interface():
+    with SimArm() as robot:
+        s = robot.spec
+        assert s.cameras == ["front", "side", "top", "wrist"] and s.image_size == 128
+        assert (s.proprio_dim, s.action_dim, s.policy_hz, s.control_hz) == (8, 7, 10.0, 100.0)
+        obs = robot.reset(task="red", seed=0)
+        assert set(obs.images) == set(s.cameras)
+        assert all(im.shape == (128, 128, 3) and im.dtype == np.uint8 for im in obs.images.values())
+        assert obs.proprio.shape == (8,) and obs.proprio.dtype == np.float32
+        assert robot.instruction == TASKS["red"]
+        # One relative action = control_hz / policy_hz low-level ticks, ending at the target pose.
+        before, ticks = obs.proprio[:3].copy(), robot.ticks
+        robot.send_action(np.array([0.02, -0.01, 0.01, 0, 0, 0, 0], np.float32))
+        assert robot.ticks - ticks == 10
+        assert np.allclose(robot.observe().proprio[:3] - before, [0.02, -0.01, 0.01], atol=1e-6)
+        # The wrist camera moves with the arm; the front camera sees the arm move.
+        assert not np.array_equal(robot.observe().images["wrist"], obs.images["wrist"])
+
+
+def test_safety_clipping_and_invalid_actions():
+    robot = SimArm(**SMALL)
+    a, clipped = robot.clip_action([1.0, 0, 0, 0, 0, 5.0, 2.0])
+    assert clipped and a[0] == pytest.approx(0.03) and a[5] == pytest.approx(0.2) and a[6] == 1.0
+    for bad in ([np.nan] * 7, [0.0] * 6):
+        with pytest.raises(ValueError):
+            robot.clip_action(bad)
+    robot.reset(seed=0)
+    for _ in range(30):  # pushing down forever never leaves the workspace
+        robot.send_action([0, 0, -0.03, 0, 0, 0, 0])
+    assert robot.observe().proprio[2] >= 0.0
+
+
+def test_min_jerk_trajectory_and_rotations():
+    tr = PoseTrajectory([0, 0, 0], [0, 0, 0, 1], [1, 0, 0], axis_angle_to_quat([0, 0, 0.4]), 0.1)
+    p_mid, _ = tr.at(0.05)
+    assert np.allclose(p_mid, [0.5, 0, 0]) and np.allclose(tr.at(0.1)[0], [1, 0, 0])
+    assert tr.at(0.01)[0][0] < 0.01 * 10 * 0.1  # starts slowly (zero velocity at the ends)
+    assert np.allclose(quat_to_axis_angle(tr.at(0.1)[1]), [0, 0, 0.4])
+
+
+class NoneController:
+    """A controller whose server never answers: the loop must hold and abort, never execute junk."""
+
+    def reset(self, instruction):
+        pass
+
+    def act(self, obs):
+        return None
+
+
+def test_loop_holds_and_aborts_without_actions():
+    robot = SimArm(**SMALL)
+    res = run_episode(robot, NoneController(), max_steps=20, realtime=False, max_failures=3)
+    assert res.held_steps == 3 and len(res.actions) == 0 and "consecutive" in res.aborted
+
+
+def test_scripted_recording_writes_episodes_with_instructions(tmp_path):
+    robot = SimArm(**SMALL)
+    summary = record(robot, lambda r: r.demonstrator(), tmp_path / "demos", episodes=4, max_steps=40,
+                     log=lambda s: None)
+    assert summary["kept"] == 4 and summary["success_rate"] == 1.0
+    store = EpisodeStore(tmp_path / "demos")
+    assert len(store) == 4 and set(store.instructions) == set(TASKS.values())
+    assert store.cameras == ["front", "wrist"] and store.dim("proprio") == 8 and store.dim("actions") == 7
+    assert store.info["fps"] == 10.0 and store.info["action_meaning"][0] == "dx"
+    ep = store.episode(0)
+    assert ep.images["front"].shape[1:] == (32, 32, 3) and len(ep.actions) == len(ep.proprio) > 5
+
+
+def test_realtime_controller_thread_runs_at_100hz():
+    robot = SimArm(**SMALL, realtime=True)
+    try:
+        robot.reset(seed=0)
+        t0, n0 = time.perf_counter(), robot.ticks
+        time.sleep(0.3)
+        rate = (robot.ticks - n0) / (time.perf_counter() - t0)
+        assert 50 < rate <= 110, rate  # shared CI cores: allow slack below 100
+    finally:
+        robot.close()
+
+
+@pytest.fixture(scope="module")
+def sim_checkpoint(tmp_path_factory):
+    """collect (scripted demos) -> a checkpoint with that data's layout (random weights: no training time)."""
+    from baku.serve.random_checkpoint import random_checkpoint
+
+    root = tmp_path_factory.mktemp("e2e")
+    record(SimArm(**SMALL), lambda r: r.demonstrator(), root / "demos", episodes=2, max_steps=40, log=lambda s: None)
+    return random_checkpoint(root / "ckpt", data=str(root / "demos"), overrides=["data.chunk=10"])
+
+
+# The robot process runs with torch (and the policy code) made unimportable: a robot computer needs neither.
+ROBOT_PROCESS = r"""
+import sys
+class _Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] == "torch" or name in ("baku.policy", "baku.serve.server"):
+            raise ImportError(name + " is blocked on the robot side")
+sys.meta_path.insert(0, _Block())
+from baku.cli import UserError, build_parser
+args = build_parser().parse_args(sys.argv[1:])
+try:
+    sys.exit(args.func(args))
+except UserError as e:  # what baku.cli.main does (main itself imports torch for its error types)
+    print(f"baku record: error: {e}", file=sys.stderr)
+    sys.exit(2)
+"""
+
+
+def _robot(args: list[str], token: str | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    if token:
+        env["BAKU_SERVE_TOKEN"] = token
+    return subprocess.run([sys.executable, "-c", ROBOT_PROCESS, "record", *args], capture_output=True, text=True,
+                          env=env, timeout=90)
+
+
+def test_end_to_end_server_and_robot_in_separate_processes(sim_checkpoint, tmp_path):
+    from baku.serve.process import ServerProcess
+
+    with ServerProcess(sim_checkpoint, "--token", "t0k", "--no-new-instructions") as srv:
+        common = ["--controller", "policy", "--url", srv.url, "--cameras", "front,wrist", "--episodes", "1"]
+        out = _robot([str(tmp_path / "rollouts"), *common, "--image-size", "32", "--max-steps", "8", "--timeout",
+                      "2", "--json"], token="t0k")
+        assert out.returncode == 0, out.stderr + srv.stderr()
+        summary = json.loads(out.stdout.strip().splitlines()[-1])
+        assert "session" in srv.stderr()  # the server saw the robot's session
+        # A robot whose cameras do not fit the policy is refused before it moves, saying what to change.
+        bad = _robot([*common, "--image-size", "64"], token="t0k")
+        assert bad.returncode == 2 and "do not fit" in bad.stderr and "--image-size 32" in bad.stderr, bad.stderr
+        # A wrong token is refused with a clear message.
+        denied = _robot([*common, "--image-size", "32"], token="wrong")
+        assert denied.returncode == 2 and "unauthorized" in denied.stderr, denied.stderr
+    loop = summary["loop"]
+    assert loop["steps"] == 8 and loop["hz"] == 10.0
+    assert 7.0 < loop["achieved_hz"] <= 10.5, loop  # paced at 10 Hz, not as fast as possible
+    assert loop["latency_p50_ms"] < 100, loop
+    store = EpisodeStore(tmp_path / "rollouts")  # deployment rollouts are recorded too
+    assert len(store) == 1 and len(store.episode(0).actions) == 8
