@@ -229,3 +229,36 @@ def test_reset_starts_a_new_episode(client):
     client.reset()
     again = client.infer(o)
     assert again["step"] == 1 and np.allclose(again["action"], first[0], atol=1e-5)
+
+
+def test_batcher_one_bad_request_does_not_fail_its_batch(checkpoint):
+    """In-process: requests queued together run as one batch; a bad one is answered alone with its error."""
+    from baku.policy import Policy
+    from baku.serve.batcher import BatchedPolicy
+    from baku.serve.protocol import ProtocolError
+    from baku.serve.session import Session
+
+    pol = Policy.from_checkpoint(checkpoint, allow_new_instructions=False)
+    bp = BatchedPolicy(pol, max_sessions=4)
+    try:
+        slots = [bp.open() for _ in range(4)]
+        assert bp.open() is None  # full
+        sess = [Session(pol.describe(), s) for s in slots]
+        with bp._compute:  # hold the worker so all four requests queue up and form one batch
+            futs = [bp.submit(s.slot, s.decode(P.unpack(P.pack(P.encode_obs(obs(30 + i))))), True)
+                    for i, s in enumerate(sess)]
+        alone = [f.result(30) for f in futs]
+        assert max(r[3] for r in alone) >= 3  # the worker takes one, the rest queue behind the lock together
+        bad = sess[2].decode(P.unpack(P.pack(P.encode_obs(obs(40, instruction="fly away")))))
+        with bp._compute:
+            futs = [bp.submit(s.slot, bad if i == 2 else s.decode(P.unpack(P.pack(P.encode_obs(obs(30 + i))))))
+                    for i, s in enumerate(sess)]
+        for i, f in enumerate(futs):
+            if i == 2:
+                with pytest.raises(ProtocolError, match="fly away"):
+                    f.result(30)
+            else:
+                assert f.result(30)[0].shape == (ADIM,)
+        assert alone[0][1].shape == (CHUNK, ADIM)
+    finally:
+        bp.shutdown()
