@@ -48,6 +48,8 @@ class DataConfig:
     """Data-loading worker processes; 0 = one prefetch thread in the trainer (best on 2 cores)."""
     prefetch: int = 4
     """Batches prepared ahead of the training step."""
+    goal_k: int = 30
+    """Intermediate-goal offset: the goal is the frame k steps ahead in the same demo (paper: 30 MW, 50 LIBERO)."""
 
 
 @dataclass
@@ -58,8 +60,15 @@ class ModelConfig:
     """Width of every sensory token before the trunk."""
     hidden_dim: int = 256
     """Trunk width (paper: 256; the model-size sweep uses 128/256/512/1024)."""
-    trunk: str = "gpt"
-    """Observation trunk: 'gpt' (causal transformer)."""
+    trunk: Literal["gpt", "mlp"] = "gpt"
+    """Observation trunk: 'gpt' (causal transformer) or 'mlp' (tokens concatenated, 2-layer MLP)."""
+    tokens: Literal["separate", "concat"] = "separate"
+    """One token per camera/proprio (paper) or all of a step's sensory tokens concatenated into one."""
+    history_loss: Literal["all", "last"] = "all"
+    """With history h > 1: loss at every action token (multi-step, paper) or only at the last."""
+    prompt: Literal["text", "goal", "intermediate_goal"] = "text"
+    """Task conditioning: the instruction, the last frame of another demo of the task, or the frame
+    data.goal_k steps ahead in the same demo."""
     n_layer: int = 8
     """Transformer layers."""
     n_head: int = 4
@@ -80,6 +89,55 @@ class ModelConfig:
     """One image encoder per camera instead of one shared encoder."""
     language: bool = True
     """Use the instruction (prompt token + FiLM)."""
+    # --- multimodal heads (baku/models/heads/*) --------------------------------------------------
+    gmm_modes: int = 5
+    """GMM head: mixture components."""
+    gmm_min_std: float = 1e-4
+    """GMM head: floor on the softplus scale."""
+    gmm_inference: Literal["mode", "sample", "mean"] = "mode"
+    """GMM head at inference: mean of the most likely mode, a sample, or the mixture mean (the reference)."""
+    bet_bins: int = 64
+    """BeT head: k-means bins over training chunks."""
+    bet_kmeans_iters: int = 100
+    """BeT head: k-means iterations (batched, memory-bounded)."""
+    bet_offset_weight: float = 100.0
+    """BeT head: weight of the offset regression loss."""
+    bet_inference: Literal["sample", "argmax"] = "sample"
+    """BeT / VQ-BeT heads: sample the bin (code) or take the most likely one."""
+    focal_gamma: float = 2.0
+    """BeT / VQ-BeT heads: focal-loss gamma."""
+    vqbet_quantizers: int = 2
+    """VQ-BeT: residual quantizers (paper: 2)."""
+    vqbet_codes: int = 16
+    """VQ-BeT: codes per quantizer (paper: 16)."""
+    vqbet_latent: int = 256
+    """VQ-BeT: VQ-VAE latent width (paper: 256)."""
+    vqbet_vqvae_hidden: int = 128
+    """VQ-BeT: VQ-VAE encoder/decoder hidden width."""
+    vqbet_vqvae_steps: int = 3000
+    """VQ-BeT: VQ-VAE pre-training steps (a cached stage, reused across runs and resumes)."""
+    vqbet_vqvae_batch: int = 2048
+    """VQ-BeT: VQ-VAE pre-training batch."""
+    vqbet_vqvae_lr: float = 1e-3
+    """VQ-BeT: VQ-VAE learning rate."""
+    vqbet_offset_weight: float = 100.0
+    """VQ-BeT: weight of the offset loss."""
+    vqbet_inference: Literal["sample", "argmax"] = "sample"
+    """VQ-BeT: sample codes or take the most likely."""
+    diffusion_train_steps: int = 100
+    """Diffusion head: DDPM noise steps in training (paper: 100)."""
+    diffusion_inference_steps: int = 10
+    """Diffusion head: denoising steps at inference (DDIM; 100 with ddpm = the full chain)."""
+    diffusion_sampler: Literal["ddim", "ddpm"] = "ddim"
+    """Diffusion head: inference sampler."""
+    diffusion_layers: int = 2
+    """Diffusion head: transformer denoiser layers (paper: 2)."""
+    diffusion_heads: int = 2
+    """Diffusion head: denoiser attention heads."""
+    diffusion_dropout: float = 0.1
+    """Diffusion head: denoiser dropout."""
+    diffusion_clip: float = 1.0
+    """Diffusion head: clip the denoised sample to [-clip, clip] (actions are normalized to [-1, 1])."""
 
 
 @dataclass
@@ -163,7 +221,7 @@ PRESETS: dict[str, typing.Callable[[], Config]] = {
     "metaworld": lambda: _preset(preset="metaworld", suite="metaworld", demos_per_task=35, model__image_size=84,
                                  data__chunk=10, train__steps=600_000, train__batch_size=64, data__use_proprio=False),
     "libero": lambda: _preset(preset="libero", suite="libero", demos_per_task=50, model__image_size=128,
-                              data__chunk=10, train__steps=600_000, train__batch_size=64),
+                              data__chunk=10, data__goal_k=50, train__steps=600_000, train__batch_size=64),
     "dmc": lambda: _preset(preset="dmc", suite="dmc", demos_per_task=500, data__obs="state", data__chunk=3,
                            train__steps=2_000_000, train__batch_size=128),
     "xarm": lambda: _preset(preset="xarm", suite="xarm", demos_per_task=15, model__image_size=128, data__chunk=20,
@@ -174,6 +232,18 @@ PRESETS: dict[str, typing.Callable[[], Config]] = {
                             data__chunk=4, train__steps=300, train__batch_size=32, train__log_every=25,
                             train__save_every=100, data__val_fraction=0.1),
 }
+
+
+# The paper's model-size rows (4.4M / 10M / 31M / 114M) come from the trunk width, which the authors'
+# code also uses as the head's hidden width. Built counts are in README (tests/test_model.py).
+MODEL_SIZES = {"4.4M": 128, "10M": 256, "31M": 512, "114M": 1024}
+
+
+def model_size_overrides(name: str) -> list[str]:
+    if name not in MODEL_SIZES:
+        raise ConfigError(f"unknown model size {name!r}; choose one of {list(MODEL_SIZES)}")
+    w = MODEL_SIZES[name]
+    return [f"model.hidden_dim={w}", f"model.head_hidden={w}"]
 
 
 def preset(name: str) -> Config:

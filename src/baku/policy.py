@@ -5,7 +5,8 @@ Observations are raw and batched over N environments::
     obs = {"images": {camera: uint8[N, H, W, 3]},   # pixel policies
            "proprio": float32[N, P],                # if the policy uses proprioception
            "state": float32[N, S],                  # state policies (DMC)
-           "instruction": str | list[str]}          # one per env, or one for all
+           "instruction": str | list[str],          # one per env, or one for all
+           "goal_images": {camera: uint8[N, H, W, 3]}}  # goal-image policies (see baku.goals)
 
 ``act(obs)`` returns unnormalized float32[N, A] actions for the current step, after
 temporal ensembling (or open-loop chunk execution, or first action; ``policy.ensemble``).
@@ -23,6 +24,9 @@ from baku.config import from_dict
 from baku.ensemble import ChunkExecutor, TemporalEnsembler
 from baku.models.baku import BakuModel, ModelSpec
 from baku.train.checkpoint import load_weights, read_meta
+
+
+_PER_ENV = ("lang", "goal_images")  # one per env, not one per history step
 
 
 class ObservationError(ValueError):
@@ -141,6 +145,16 @@ class Policy:
         for k, v in arrays.items():
             if len(v) != n:
                 raise ObservationError(f"key '{k}' has {len(v)} envs, others have {n}")
+        if m.goal:
+            goals = obs.get("goal_images")
+            if not isinstance(goals, dict) or any(c not in goals for c in m.cameras):
+                raise ObservationError(f"key 'goal_images' must map cameras {m.cameras} to uint8 [N, H, W, 3] goal "
+                                       f"frames (this policy is conditioned on {self.cfg.model.prompt}; "
+                                       "see baku.goals.GoalProvider)")
+            g = np.stack([np.asarray(goals[c]).reshape(-1, *arrays["images"].shape[2:]) for c in m.cameras], 1)
+            if g.dtype != np.uint8 or len(g) != n:
+                raise ObservationError(f"key 'goal_images' must be uint8 with {n} envs, got {g.dtype} {len(g)}")
+            arrays["goal_images"] = g
         instr = obs.get("instruction")
         if m.use_lang:
             instr = [instr] * n if isinstance(instr, str) else instr
@@ -153,11 +167,16 @@ class Policy:
     def predict_chunk(self, obs: dict, _arrays=None) -> np.ndarray:
         """Stateless: the action chunk [N, q, A] for these observations as the only history."""
         n, arrays = _arrays if _arrays is not None else self._check(obs)
-        batch = {k: torch.from_numpy(v).unsqueeze(1).to(self.device) for k, v in arrays.items() if k != "lang"}
-        if "lang" in arrays:
-            batch["lang"] = torch.from_numpy(arrays["lang"]).to(self.device)
+        batch = self._batch({k: v[:, None] for k, v in arrays.items() if k not in _PER_ENV}, arrays)
         with torch.inference_mode():
             return self.model.predict(batch).cpu().numpy()
+
+    def _batch(self, per_step: dict[str, np.ndarray], arrays: dict) -> dict[str, torch.Tensor]:
+        batch = {k: torch.from_numpy(v).to(self.device) for k, v in per_step.items()}
+        for k in _PER_ENV:
+            if k in arrays:
+                batch[k] = torch.from_numpy(arrays[k]).to(self.device)
+        return batch
 
     def act(self, obs: dict, env_ids=None) -> np.ndarray:
         """Actions float32[N, A] for the current step of each env (``env_ids`` = a subset of envs)."""
@@ -170,10 +189,10 @@ class Policy:
         h = self.model.history
         if h > 1:  # stack each env's last h observations; before step h-1, repeat the first (as in training)
             for j, i in enumerate(ids.tolist()):
-                self._hist[i].append({k: v[j] for k, v in arrays.items() if k != "lang"})
+                self._hist[i].append({k: v[j] for k, v in arrays.items() if k not in _PER_ENV})
             stacked = {}
             for k in arrays:
-                if k == "lang":
+                if k in _PER_ENV:
                     continue
                 rows = []
                 for i in ids.tolist():
@@ -181,11 +200,9 @@ class Policy:
                     hist = [hist[0]] * (h - len(hist)) + hist
                     rows.append(np.stack([o[k] for o in hist]))
                 stacked[k] = np.stack(rows)
-            batch = {k: torch.from_numpy(v).to(self.device) for k, v in stacked.items()}
+            batch = self._batch(stacked, arrays)
         else:
-            batch = {k: torch.from_numpy(v).unsqueeze(1).to(self.device) for k, v in arrays.items() if k != "lang"}
-        if "lang" in arrays:
-            batch["lang"] = torch.from_numpy(arrays["lang"]).to(self.device)
+            batch = self._batch({k: v[:, None] for k, v in arrays.items() if k not in _PER_ENV}, arrays)
         if self.mode == "open_loop":
             need = self._exec.needs_query()[ids]
             chunks = None

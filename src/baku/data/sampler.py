@@ -46,6 +46,7 @@ class Batch:
     proprio: float32[B, T, P] or None;  state: float32[B, T, S] or None
     actions: float32[B, T, q, A];  action_mask: bool[B, T, q];  obs_mask: bool[B, T]
     instruction: int64[B], index into ``store.instructions``;  task: int64[B]
+    goal_images: uint8[B, V, H, W, 3] or None (goal-image prompts)
     """
 
     images: np.ndarray | None
@@ -56,6 +57,7 @@ class Batch:
     obs_mask: np.ndarray
     instruction: np.ndarray
     task: np.ndarray
+    goal_images: np.ndarray | None = None
 
     def as_dict(self) -> dict[str, np.ndarray]:
         return {k: v for k, v in self.__dict__.items() if v is not None}
@@ -65,12 +67,16 @@ class WindowSampler:
     """Draws windows from ``episodes`` of ``store``; task-balanced (paper) or frame-balanced."""
 
     def __init__(self, store: EpisodeStore, episodes: list[int] | None = None, history: int = 1, chunk: int = 10,
-                 balance: str = "task", seed: int = 0, cameras: list[str] | None = None):
+                 balance: str = "task", seed: int = 0, cameras: list[str] | None = None, goal: str = "text",
+                 goal_k: int = 30):
         if history < 1 or chunk < 1:
             raise ValueError(f"history and chunk must be >= 1, got history={history} chunk={chunk}")
         if balance not in ("task", "frame"):
             raise ValueError(f"balance must be 'task' or 'frame', got {balance!r}")
+        if goal not in ("text", "goal", "intermediate_goal"):
+            raise ValueError(f"goal must be text, goal or intermediate_goal, got {goal!r}")
         self.store, self.h, self.q, self.balance, self.seed = store, history, chunk, balance, seed
+        self.goal, self.goal_k = goal, goal_k
         self.episodes = np.array(sorted(episodes if episodes is not None else range(len(store))), dtype=np.int64)
         if len(self.episodes) == 0:
             raise ValueError("the sampler was given no episodes")
@@ -80,6 +86,7 @@ class WindowSampler:
         self.task_index = {s: i for i, s in enumerate(store.tasks)}
         tasks = np.array([self.task_index[store.episodes[e]["task"]] for e in self.episodes])
         self.task_groups = [np.flatnonzero(tasks == t) for t in np.unique(tasks)]
+        self.same_task = {int(e): self.episodes[g] for g in self.task_groups for e in self.episodes[g]}
         self.cum = np.cumsum(self.lengths)
 
     @property
@@ -102,10 +109,37 @@ class WindowSampler:
     def batch(self, step: int, batch_size: int, rank: int = 0, world: int = 1) -> Batch:
         """This rank's shard of global batch ``step`` (global size ``batch_size``)."""
         eps, anchors = self.draw(step, batch_size)
-        per = batch_size // world
-        return self.fetch(eps[rank * per:(rank + 1) * per], anchors[rank * per:(rank + 1) * per])
+        goal_eps = self.draw_goal_episodes(eps, np.random.default_rng([self.seed, step, 1]))
+        sl = slice(rank * (batch_size // world), (rank + 1) * (batch_size // world))
+        return self.fetch(eps[sl], anchors[sl], None if goal_eps is None else goal_eps[sl])
 
-    def fetch(self, eps: np.ndarray, anchors: np.ndarray) -> Batch:
+    def draw_goal_episodes(self, eps: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
+        """For goal prompts: another demonstration of the same task (itself if it is the only one)."""
+        if self.goal != "goal":
+            return None
+        out = []
+        for e in eps.tolist():
+            pool = self.same_task[e]
+            others = pool[pool != e]
+            out.append(int((others if len(others) else pool)[rng.integers(0, len(others) or len(pool))]))
+        return np.array(out, np.int64)
+
+    def goal_frames(self, eps: np.ndarray, anchors: np.ndarray, goal_eps: np.ndarray | None) -> np.ndarray:
+        """uint8[B, V, H, W, 3]: the last frame of ``goal_eps`` (goal) or frame t+k of the same demo."""
+        st = self.store
+        H, W, _ = st.keys[f"images.{self.cameras[0]}"]["shape"]
+        out = np.empty((len(eps), len(self.cameras), H, W, 3), np.uint8)
+        for b, (ep, t) in enumerate(zip(eps.tolist(), anchors.tolist())):
+            if self.goal == "goal":
+                src = int(goal_eps[b])
+                row = int(st.episodes[src]["length"]) - 1
+            else:
+                src, row = ep, min(t + self.goal_k, int(st.episodes[ep]["length"]) - 1)
+            for v, cam in enumerate(self.cameras):
+                out[b, v] = st.read(src, f"images.{cam}", row, row + 1)[0]
+        return out
+
+    def fetch(self, eps: np.ndarray, anchors: np.ndarray, goal_eps: np.ndarray | None = None) -> Batch:
         st, h, q = self.store, self.h, self.q
         B = len(eps)
         act_dim = st.dim("actions")
@@ -134,4 +168,10 @@ class WindowSampler:
                 images[b, :, v] = st.read_rows(ep, f"images.{cam}", obs_rows)
         instr = np.array([self.instr_index[st.episodes[e]["instruction"]] for e in eps.tolist()], np.int64)
         task = np.array([self.task_index[st.episodes[e]["task"]] for e in eps.tolist()], np.int64)
-        return Batch(images, low.get("proprio"), low.get("state"), actions, action_mask, obs_mask, instr, task)
+        goal = None
+        if self.goal != "text" and self.cameras:
+            if self.goal == "goal" and goal_eps is None:
+                goal_eps = self.draw_goal_episodes(eps, np.random.default_rng([self.seed, int(eps.sum())]))
+            goal = self.goal_frames(eps, anchors, goal_eps)
+        return Batch(images, low.get("proprio"), low.get("state"), actions, action_mask, obs_mask, instr, task,
+                     goal)

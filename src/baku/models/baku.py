@@ -22,7 +22,7 @@ from baku.models.mlp import mlp
 from baku.models.normalizer import Normalizer
 from baku.models.resnet_film import FiLMResNet
 from baku.models.text import TEXT_DIM
-from baku.models.trunk import TRUNKS
+from baku.models.trunk import GPTTrunk, MLPTrunk
 
 
 @dataclass
@@ -43,12 +43,16 @@ class ModelSpec:
 
 
 class BakuModel(nn.Module):
+    """Options (config): trunk gpt|mlp, tokens separate|concat, prompt text|goal|intermediate_goal,
+    history h with loss at every action token or the last, FiLM on/off, shared/separate encoders."""
+
     def __init__(self, cfg: Config, spec: ModelSpec, stats: dict):
         super().__init__()
         m, d = cfg.model, cfg.data
         self.cfg, self.spec = cfg, spec
         self.history, self.chunk = d.history, d.chunk
-        self.use_lang = m.language
+        self.goal = m.prompt != "text"
+        self.use_lang = m.language and not self.goal  # goal-image prompts replace the instruction
         self.use_state = d.obs == "state"
         self.cameras = [] if self.use_state else list(spec.cameras)
         self.use_proprio = (not self.use_state) and d.use_proprio and spec.proprio_dim > 0
@@ -56,21 +60,28 @@ class BakuModel(nn.Module):
             raise ValueError("data.obs=pixels but the dataset has no cameras; use data.obs=state")
         if self.use_state and spec.state_dim == 0:
             raise ValueError("data.obs=state but the dataset has no 'state' key")
+        if self.goal and not self.cameras:
+            raise ValueError(f"model.prompt={m.prompt} needs camera images (goal images)")
         R = m.repr_dim
-        film = m.film and m.language
         n_enc = len(self.cameras) if m.separate_encoders else min(1, len(self.cameras))
-        self.encoders = nn.ModuleList([FiLMResNet(R, R, film=film) for _ in range(n_enc)])
+        self.encoders = nn.ModuleList([FiLMResNet(R, R, film=m.film and self.use_lang) for _ in range(n_enc)])
         self.lang_proj = mlp([TEXT_DIM, R, R]) if self.use_lang else None
         self.proprio_proj = mlp([spec.proprio_dim, R, R]) if self.use_proprio else None
         self.state_proj = mlp([spec.state_dim, R, R]) if self.use_state else None
         self.action_token = nn.Parameter(torch.randn(1, 1, 1, R))
-        per_step = len(self.cameras) + int(self.use_proprio or self.use_state) + 1
-        self.tokens_per_step, self.n_prompt = per_step, int(self.use_lang)
-        need = self.n_prompt + self.history * per_step
-        block = m.block_size or need
-        if block < need:
-            raise ValueError(f"model.block_size={block} is smaller than the {need} tokens this config needs")
-        self.trunk = TRUNKS[m.trunk](R, m.hidden_dim, m.n_layer, m.n_head, m.dropout, block)
+        sensory = len(self.cameras) + int(self.use_proprio or self.use_state)
+        self.merge = nn.Linear(sensory * R, R) if m.tokens == "concat" else None
+        obs_tokens = 1 if self.merge is not None else sensory
+        self.tokens_per_step = obs_tokens + 1
+        self.n_prompt = len(self.cameras) if self.goal else int(self.use_lang)
+        if m.trunk == "gpt":
+            need = self.n_prompt + self.history * self.tokens_per_step
+            block = m.block_size or need
+            if block < need:
+                raise ValueError(f"model.block_size={block} is smaller than the {need} tokens this config needs")
+            self.trunk = GPTTrunk(R, m.hidden_dim, m.n_layer, m.n_head, m.dropout, block)
+        else:
+            self.trunk = MLPTrunk(R, m.hidden_dim, self.n_prompt, obs_tokens, self.history, m.dropout)
         if m.head not in HEADS:
             raise ValueError(f"unknown model.head {m.head!r}; choose one of {sorted(HEADS)}")
         self.head = HEADS[m.head](m.hidden_dim, spec.action_dim, d.chunk, m)
@@ -88,36 +99,54 @@ class BakuModel(nn.Module):
                     nn.init.zeros_(mod.bias)
 
     # ------------------------------------------------------------------------------------------
-    def features(self, images: torch.Tensor | None, lowdim: torch.Tensor | None, lang: torch.Tensor | None
-                 ) -> torch.Tensor:
+    def encode_images(self, images: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
+        """uint8 [B, T, V, H, W, 3] (+ condition [B, R]) -> [B, T, V, R]. Scaled to [0, 1] here, for
+        observations and goal images alike (the reference feeds goal images 0-255 at evaluation)."""
+        B, T, V = images.shape[:3]
+        # uint8 NHWC -> float NCHW with channels-last strides: the permute is free.
+        x = images.permute(0, 1, 2, 5, 3, 4).float().div_(255.0)
+        views = []
+        for v in range(V):
+            enc = self.encoders[v if len(self.encoders) > 1 else 0]
+            xv = rearrange(x[:, :, v], "b t c h w -> (b t) c h w")
+            if self.cfg.train.channels_last:
+                xv = xv.contiguous(memory_format=torch.channels_last)
+            cv = None if cond is None else cond.repeat_interleave(T, dim=0)
+            views.append(rearrange(enc(xv, cv), "(b t) r -> b t r", b=B))
+        return torch.stack(views, dim=2)
+
+    def features(self, images: torch.Tensor | None, lowdim: torch.Tensor | None, lang: torch.Tensor | None,
+                 goal_images: torch.Tensor | None = None) -> torch.Tensor:
         """images uint8 [B, T, V, H, W, 3]; lowdim (normalized proprio or state) [B, T, P];
-        lang [B, 384] -> action-token features [B, T, hidden]."""
+        lang [B, 384]; goal_images uint8 [B, V, H, W, 3] -> action-token features [B, T, hidden]."""
         ref = images if images is not None else lowdim
         B, T = ref.shape[:2]
         cond = self.lang_proj(lang) if self.use_lang else None  # [B, R]
         step_tokens = []
         if self.cameras:
-            V = images.shape[2]
-            # uint8 NHWC -> float NCHW with channels-last strides: the permute is free.
-            x = images.permute(0, 1, 2, 5, 3, 4).float().div_(255.0)
-            views = []
-            for v in range(V):
-                enc = self.encoders[v if len(self.encoders) > 1 else 0]
-                xv = rearrange(x[:, :, v], "b t c h w -> (b t) c h w")
-                if self.cfg.train.channels_last:
-                    xv = xv.contiguous(memory_format=torch.channels_last)
-                cv = None if cond is None else cond.repeat_interleave(T, dim=0)
-                views.append(rearrange(enc(xv, cv), "(b t) r -> b t r", b=B))
-            step_tokens.append(torch.stack(views, dim=2))  # [B, T, V, R]
+            step_tokens.append(self.encode_images(images, cond))  # [B, T, V, R]
         if self.proprio_proj is not None:
             step_tokens.append(self.proprio_proj(lowdim).unsqueeze(2))
         if self.state_proj is not None:
             step_tokens.append(self.state_proj(lowdim).unsqueeze(2))
-        dtype = step_tokens[0].dtype
-        step_tokens.append(self.action_token.to(dtype).expand(B, T, 1, -1))
-        seq = rearrange(torch.cat(step_tokens, dim=2), "b t k r -> b (t k) r")
-        if cond is not None:
-            seq = torch.cat([cond.unsqueeze(1).to(seq.dtype), seq], dim=1)
+        obs = torch.cat(step_tokens, dim=2)  # [B, T, K, R]
+        if self.merge is not None:
+            obs = self.merge(obs.flatten(2)).unsqueeze(2)
+        prompt = None
+        if self.goal:
+            if goal_images is None:
+                raise ValueError(f"model.prompt={self.cfg.model.prompt} needs goal images")
+            prompt = self.encode_images(goal_images.unsqueeze(1), None)[:, 0]  # [B, V, R]
+        elif cond is not None:
+            prompt = cond.unsqueeze(1)
+        if prompt is not None:
+            prompt = prompt.to(obs.dtype)
+        if isinstance(self.trunk, MLPTrunk):
+            return self.trunk(prompt, obs)
+        act = self.action_token.to(obs.dtype).expand(B, T, 1, -1)
+        seq = rearrange(torch.cat([obs, act], dim=2), "b t k r -> b (t k) r")
+        if prompt is not None:
+            seq = torch.cat([prompt, seq], dim=1)
         out = self.trunk(seq)[:, self.n_prompt:]
         return out[:, self.tokens_per_step - 1::self.tokens_per_step]  # the ACT positions, [B, T, hidden]
 
@@ -130,7 +159,7 @@ class BakuModel(nn.Module):
         lang = batch.get("lang")
         if lang is None and self.use_lang:
             lang = self.instr_emb[batch["instruction"]]
-        return batch.get("images") if self.cameras else None, lowdim, lang
+        return batch.get("images") if self.cameras else None, lowdim, lang, batch.get("goal_images")
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         return self.loss(batch)  # DDP and torch.compile wrap forward()
@@ -139,7 +168,11 @@ class BakuModel(nn.Module):
         """batch: images/proprio/state [B, T, ...], actions [B, T, q, A] raw, action_mask [B, T, q]."""
         feat = self.features(*self._inputs(batch))
         target = rearrange(self.normalizer.normalize("actions", batch["actions"]), "b t q a -> b t (q a)")
-        return self.head.loss(feat, target.float(), batch["action_mask"])
+        mask = batch["action_mask"]
+        if self.cfg.model.history_loss == "last" and mask.shape[1] > 1:
+            mask = mask.clone()
+            mask[:, :-1] = False
+        return self.head.loss(feat, target.float(), mask)
 
     @torch.no_grad()
     def predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -153,7 +186,7 @@ def param_counts(model: BakuModel) -> dict[str, int]:
     """Parameters per module (trainable and frozen), as reported in README and tested."""
     n = lambda mod: sum(p.numel() for p in mod.parameters()) if mod is not None else 0  # noqa: E731
     counts = {
-        "vision": n(model.encoders), "language": n(model.lang_proj), "proprio": n(model.proprio_proj),
+        "vision": n(model.encoders) + n(model.merge), "language": n(model.lang_proj), "proprio": n(model.proprio_proj),
         "state": n(model.state_proj), "action_token": model.action_token.numel(), "trunk": n(model.trunk),
         "head": n(model.head),
     }

@@ -1,4 +1,4 @@
-"""Observation trunks: a causal GPT (nanoGPT/minGPT style) over the token sequence.
+"""Observation trunks: a causal GPT (nanoGPT/minGPT style) over the token sequence, and an MLP.
 
 Pre-LayerNorm blocks, tanh-GELU MLP (4x), learned absolute positions, dropout on
 embeddings/attention/residuals, attention through ``scaled_dot_product_attention``.
@@ -66,4 +66,25 @@ class GPTTrunk(nn.Module):
         return self.lm_head(self.ln_f(x))
 
 
-TRUNKS = {"gpt": GPTTrunk}
+
+class MLPTrunk(nn.Module):
+    """The paper's MLP-trunk ablation: a step's feature is an MLP of every token up to that step, concatenated.
+
+    prompt [B, P, in_dim] (or None), steps [B, T, K, in_dim] (sensory tokens, no action token)
+    -> [B, T, width]. Steps after t are zeroed for the feature of step t, so it stays causal
+    like the GPT trunk and the multi-step loss means the same thing.
+    """
+
+    def __init__(self, in_dim: int, width: int, n_prompt: int, tokens_per_step: int, history: int,
+                 dropout: float = 0.0):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear((n_prompt + history * tokens_per_step) * in_dim, width), nn.ReLU(),
+                                 nn.Dropout(dropout), nn.Linear(width, width), nn.ReLU())
+
+    def forward(self, prompt: torch.Tensor | None, steps: torch.Tensor) -> torch.Tensor:
+        B, T = steps.shape[:2]
+        causal = torch.tril(torch.ones(T, T, dtype=steps.dtype, device=steps.device))  # [query, step]
+        x = (steps.unsqueeze(1) * causal[None, :, :, None, None]).reshape(B, T, -1)
+        if prompt is not None:
+            x = torch.cat([prompt.reshape(B, 1, -1).expand(B, T, -1), x], dim=-1)
+        return self.net(x)

@@ -70,12 +70,13 @@ def build(cfg: Config, embed_text: bool = True) -> Built:
         from baku.models.text import embed
 
         model.instr_emb.copy_(torch.from_numpy(embed(store.instructions)))
-    kw = dict(history=d.history, chunk=d.chunk, balance=d.balance, cameras=spec.cameras)
+    kw = dict(history=d.history, chunk=d.chunk, balance=d.balance, cameras=spec.cameras, goal=cfg.model.prompt,
+              goal_k=d.goal_k)
     train_s = WindowSampler(store, train_ids, seed=cfg.train.seed, **kw)
     val_s = WindowSampler(store, val_ids, seed=cfg.train.seed + 1, **kw) if val_ids else None
     meta = {"config": to_dict(cfg), "spec": spec.to_dict(), "stats": store.stats,
             "dataset": {"path": str(store.root), "episodes": len(store), "train_episodes": len(train_ids),
-                        "val_episodes": len(val_ids), "info": info}}
+                        "val_episodes": len(val_ids), "val_episode_ids": val_ids, "info": info}}
     return Built(store, model, train_s, val_s, meta)
 
 

@@ -1,0 +1,101 @@
+"""``baku ablate GROUP``: the paper's ablation table, one training run per row, everything else fixed.
+
+Each group lists rows (a label and the config overrides that make the row) and the paper's
+success rates for that row (Table "Study of design decisions", LIBERO-90 / Meta-World / DMC).
+Every row trains on the same dataset with the same budget and seed, is evaluated on the same
+evaluation seeds, and the table reports success with 95% Wilson intervals beside the paper.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from baku.config import Config, apply_overrides, model_size_overrides
+
+SUITE_COLUMN = {"libero": 0, "metaworld": 1, "dmc": 2}
+
+
+@dataclass
+class Row:
+    label: str
+    overrides: list[str]
+    paper: tuple[float | None, float | None, float | None]  # LIBERO-90, Meta-World, DMC
+
+
+GROUPS: dict[str, list[Row]] = {
+    "trunk": [Row("MLP", ["model.trunk=mlp"], (0.81, 0.78, 0.68)),
+              Row("Transformer", [], (0.90, 0.79, 0.70))],
+    "model_size": [Row(n, model_size_overrides(n), p) for n, p in
+                   (("4.4M", (0.85, 0.78, 0.68)), ("10M", (0.90, 0.79, 0.70)), ("31M", (0.87, 0.81, 0.70)),
+                    ("114M", (0.19, 0.81, 0.68)))],
+    "action_head": [Row(label, [f"model.head={name}"], p) for label, name, p in
+                    (("MLP", "mlp", (0.90, 0.79, 0.70)), ("GMM", "gmm", (0.84, 0.65, 0.67)),
+                     ("BeT", "bet", (0.89, 0.78, 0.60)), ("VQ-BeT", "vqbet", (0.90, 0.78, 0.70)),
+                     ("Diffusion", "diffusion", (0.89, 0.45, 0.61)))],
+    "chunking": [Row("without chunking (q=1)", ["data.chunk=1"], (0.76, 0.78, 0.74)),
+                 Row("with chunking", [], (0.90, 0.79, 0.70))],
+    "history": [Row("no history", [], (0.90, 0.79, 0.70)),
+                Row("history, last-step loss", ["data.history=10", "model.history_loss=last"], (0.54, 0.08, 0.37)),
+                Row("history, multi-step loss", ["data.history=10", "model.history_loss=all"], (0.90, 0.82, 0.68))],
+    "goal_modality": [Row("Text", [], (0.90, 0.79, None)),
+                      Row("Goal image", ["model.prompt=goal"], (0.88, 0.81, None)),
+                      Row("Intermediate image", ["model.prompt=intermediate_goal"], (0.91, 0.80, None))],
+    "film": [Row("without FiLM", ["model.film=false"], (0.87, 0.79, None)),
+             Row("with FiLM", [], (0.90, 0.79, None))],
+    "encoders": [Row("shared encoder", [], (None, None, None)),
+                 Row("separate encoders", ["model.separate_encoders=true"], (None, None, None))],
+    "tokens": [Row("separate tokens", [], (None, None, None)),
+               Row("one concatenated token", ["model.tokens=concat"], (None, None, None))],
+}
+
+
+def rows(group: str) -> list[Row]:
+    from baku.cli import UserError
+
+    if group not in GROUPS:
+        raise UserError(f"unknown ablation group {group!r}; choose one of {sorted(GROUPS)}")
+    return GROUPS[group]
+
+
+def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print) -> dict:
+    """Train + evaluate every row of ``group`` from ``base``; writes ``out/ablation_<group>.{json,md}``."""
+    from baku.train.loop import train
+
+    out.mkdir(parents=True, exist_ok=True)
+    col = SUITE_COLUMN.get(base.suite)
+    results = {"group": group, "suite": base.suite, "steps": base.train.steps, "dataset": base.data.path,
+               "rows": []}
+    for i, row in enumerate(rows(group)):
+        cfg = copy.deepcopy(base)  # a fresh copy per row
+        apply_overrides(cfg, [*row.overrides, f"train.out_dir={out}", f"train.run_name={group}-{i}"])
+        log(f"[ablate {group}] row {i + 1}/{len(rows(group))}: {row.label} {row.overrides or '(base)'}")
+        t0 = time.time()
+        run_dir = train(cfg)
+        train_s = time.time() - t0
+        entry = {"label": row.label, "overrides": row.overrides, "run": str(run_dir), "train_s": round(train_s, 1),
+                 "paper": row.paper[col] if col is not None else None}
+        if eval_kw is not None:
+            from baku.eval.runner import evaluate_checkpoint
+
+            res = evaluate_checkpoint(run_dir, out=out / f"{group}-{i}-eval", **eval_kw)
+            entry.update({"success": res["mean"]["rate"], "ci95": res["mean"]["ci95"],
+                          "episodes": res["mean"]["episodes"]})
+        results["rows"].append(entry)
+        (out / f"ablation_{group}.json").write_text(json.dumps(results, indent=2))
+    (out / f"ablation_{group}.md").write_text(markdown(results))
+    return results
+
+
+def markdown(results: dict) -> str:
+    lines = [f"Ablation **{results['group']}** on {results['suite']} ({results['steps']} steps, dataset "
+             f"`{results['dataset']}`), one run per row, everything else fixed.", "",
+             "| variant | success (95% CI) | paper | train time |", "|---|---|---|---|"]
+    for r in results["rows"]:
+        ours = "—" if "success" not in r else f"{r['success']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
+        paper = "—" if r["paper"] is None else f"{r['paper']:.2f}"
+        lines.append(f"| {r['label']} | {ours} | {paper} | {r['train_s'] / 60:.1f} min |")
+    return "\n".join(lines) + "\n"
