@@ -62,6 +62,9 @@ def import_mujoco():
     gl = os.environ["MUJOCO_GL"]
     if gl not in ("egl", "osmesa", "glfw", "disable", "disabled", "off", "false", "0"):
         raise RenderBackendError(backend_help(f"unknown value {gl!r}"))
+    if gl == "glfw" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        # Checked here: GLFW would only fail later, with warnings and a half-built renderer.
+        raise RenderBackendError(backend_help("no DISPLAY or WAYLAND_DISPLAY is set"))
     try:
         import mujoco
     except Exception as e:  # noqa: BLE001  mujoco raises RuntimeError/ImportError for bad backends

@@ -1,0 +1,51 @@
+"""``baku demo``: the default main job (Meta-World demos -> BAKU from pixels -> evaluation -> report)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(sub) -> None:
+    from baku.demo import DEFAULT_DEMOS, DEFAULT_STEPS, DemoConfig
+
+    d = DemoConfig()
+    p = sub.add_parser("demo", help="end to end on Meta-World: collect, train BAKU from pixels, evaluate, report",
+                       description="Collect scripted-expert Meta-World demonstrations, train BAKU from 84x84 "
+                                   "pixels, evaluate 10 episodes per task and write a report folder. About 25 "
+                                   "minutes on 2 CPU cores with the defaults. Re-running resumes.")
+    p.add_argument("--out", default=d.out, help=f"output folder (default {d.out})")
+    p.add_argument("--tasks", default=d.tasks, help=f"Meta-World tasks (default: {d.tasks})")
+    p.add_argument("--demos", type=int, default=DEFAULT_DEMOS, help=f"demonstrations per task (default "
+                                                                     f"{DEFAULT_DEMOS})")
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help=f"training steps (default {DEFAULT_STEPS}; "
+                                                                     "the paper: 600000)")
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--episodes", type=int, default=d.episodes, help="evaluation episodes per task")
+    p.add_argument("--workers", type=int, default=d.workers, help="collection/evaluation worker processes")
+    p.add_argument("--videos", type=int, default=d.videos, help="videos per task")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("overrides", nargs="*", help="extra training config overrides (section.key=value)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from baku.cli import UserError
+    from baku.demo import DemoConfig, run_demo
+    from baku.suites.base import SuiteError
+    from baku.suites.render import RenderBackendError
+
+    dc = DemoConfig(out=args.out, tasks=args.tasks, demos=args.demos, steps=args.steps, batch_size=args.batch_size,
+                    episodes=args.episodes, workers=args.workers, videos=args.videos,
+                    overrides=tuple(args.overrides), progress=not args.no_progress)
+    try:
+        s = run_demo(dc)
+    except (SuiteError, RenderBackendError) as e:
+        raise UserError(str(e)) from None
+    lo, hi = s["mean_ci95"]
+    print()
+    print(f"report: {s['report']}")
+    print(f"mean success {s['mean_success']:.2f} (95% CI {lo:.2f}-{hi:.2f}) over {len(s['tasks'])} tasks; "
+          + ", ".join(f"{t.removesuffix('-v3')} {r:.1f}" for t, r in s["per_task"].items()))
+    print(f"wall time {s['wall_s'] / 60:.1f} min (" + ", ".join(f"{k} {v:.0f} s" for k, v in s["timings_s"].items())
+          + ")")
+    return 0

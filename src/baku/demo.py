@@ -1,0 +1,141 @@
+"""The embedded default main job: Meta-World demonstrations -> BAKU from pixels -> evaluation -> report.
+
+``baku demo`` on a 2-core CPU machine, end to end in under 30 minutes:
+
+1. **collect** scripted-expert demonstrations for a few Meta-World tasks at 84x84
+   (fast render setting: shadows, reflections, MSAA off);
+2. **train** the paper's BAKU architecture (FiLM ResNet-18 stem + 2 stages, 8-layer GPT
+   trunk, MLP head, chunk 10, temporal ensembling; 8.5M parameters) for a CPU budget of
+   steps instead of the paper's 600k;
+3. **evaluate** 10 episodes per task on evaluation seeds disjoint from the demonstrations;
+4. write a **report folder**: resolved config, training curve, success table and chart,
+   videos, and ``summary.md`` with the headline numbers and the wall time of each stage.
+
+Every stage is resumable: re-running the same command reuses a finished dataset, resumes
+an interrupted training run and re-evaluates. The trade-off (tasks, demos, steps) is
+documented in docs/metaworld.md.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from baku.suites.metaworld_tasks import EASY
+
+DEFAULT_STEPS = 3000
+DEFAULT_DEMOS = 20
+
+
+@dataclass
+class DemoConfig:
+    out: str = "runs/demo"
+    tasks: str = ",".join(EASY)
+    demos: int = DEFAULT_DEMOS
+    steps: int = DEFAULT_STEPS
+    batch_size: int = 64
+    episodes: int = 10
+    image_size: int = 84
+    workers: int = 1
+    videos: int = 2
+    overrides: tuple[str, ...] = ()
+    progress: bool = True
+
+
+def _stage(name: str, timings: dict, fn):
+    print(f"== {name}", flush=True)
+    t0 = time.perf_counter()
+    out = fn()
+    timings[name] = time.perf_counter() - t0
+    print(f"== {name} done in {timings[name]:.0f} s", flush=True)
+    return out
+
+
+def train_config(dc: DemoConfig, data: Path, out: Path):
+    from baku.config import apply_overrides, preset
+
+    cfg = preset("metaworld")
+    overrides = [f"data.path={data}", f"train.steps={dc.steps}", f"train.batch_size={dc.batch_size}",
+                 f"train.out_dir={out}", "train.run_name=train", f"train.save_every={max(500, dc.steps // 4)}",
+                 f"train.log_every={max(10, min(100, dc.steps // 60))}", f"model.image_size={dc.image_size}",
+                 f"train.progress={str(dc.progress).lower()}", *dc.overrides]
+    return apply_overrides(cfg, overrides)
+
+
+def _trained_steps(run_dir: Path) -> int:
+    latest = run_dir / "checkpoints" / "latest"
+    if not latest.exists():
+        return 0
+    from baku.train.checkpoint import read_meta
+
+    return int(read_meta(run_dir)["step"])
+
+
+def run_demo(dc: DemoConfig) -> dict:
+    """Run every stage; returns the summary (also written to ``<out>/report/summary.json``)."""
+    from baku.eval.report import training_curve, write_report
+    from baku.eval.runner import EvalConfig, evaluate_policy
+    from baku.policy import Policy
+    from baku.suites.collect import CollectConfig, collect
+    from baku.train.loop import train
+
+    out = Path(dc.out).absolute()
+    out.mkdir(parents=True, exist_ok=True)
+    data, run_dir, report = out / "data", out / "train", out / "report"
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+    ccfg = CollectConfig(suite="metaworld", tasks=dc.tasks, demos=dc.demos, image_size=dc.image_size, out=str(data),
+                         workers=dc.workers, render="fast")
+    collected = _stage("collect demonstrations", timings, lambda: collect(ccfg, progress=dc.progress))
+
+    cfg = train_config(dc, data, out)
+    done = _trained_steps(run_dir)
+    if done >= dc.steps:
+        print(f"== train: {run_dir} already has step {done}; skipping")
+        timings["train"] = 0.0
+    else:
+        resume = str(run_dir) if done > 0 else None
+        _stage("train", timings, lambda: train(cfg, resume=resume))
+    # Inference threads: 1 while a worker renders in another process (see EvalConfig.threads).
+    policy = Policy.from_checkpoint(run_dir)
+    if report.exists():
+        shutil.rmtree(report)  # a re-run re-evaluates; stale videos would mislead
+    ecfg = EvalConfig(tasks=None, episodes=dc.episodes, workers=max(1, dc.workers), videos=dc.videos,
+                      out=str(report), progress=dc.progress)
+    results = _stage("evaluate", timings, lambda: evaluate_policy(policy, ecfg))
+    files = write_report(results, report)
+    (report / "config.json").write_text((run_dir / "config.json").read_text())
+    curve = training_curve(run_dir / "log.jsonl", report / "training_curve.png")
+    wall = time.perf_counter() - t_all
+    summary = {"report": str(report), "run": str(run_dir), "dataset": str(data), "tasks": results["tasks"] and
+               list(results["tasks"]), "demos_per_task": dc.demos, "train_steps": _trained_steps(run_dir),
+               "batch_size": dc.batch_size, "mean_success": results["mean"]["rate"],
+               "mean_ci95": results["mean"]["ci95"],
+               "per_task": {t: r["rate"] for t, r in results["tasks"].items()}, "timings_s": timings,
+               "wall_s": wall, "expert_success": {t: s["success_rate"] for t, s in collected["expert"].items()},
+               "files": {**files, "training_curve": curve, "config": str(report / "config.json")},
+               "machine": f"{os.cpu_count()} CPUs", "torch_threads": cfg.train.threads or os.cpu_count()}
+    (report / "summary.json").write_text(json.dumps(summary, indent=1))
+    (report / "summary.md").write_text(_summary_md(summary, results))
+    return summary
+
+
+def _summary_md(s: dict, results: dict) -> str:
+    lo, hi = s["mean_ci95"]
+    t = s["timings_s"]
+    lines = ["# baku demo: BAKU on Meta-World from pixels", "",
+             f"**Mean success {s['mean_success']:.2f}** (95% Wilson CI {lo:.2f}-{hi:.2f}) over "
+             f"{len(s['tasks'])} tasks x {results['episodes_per_task']} episodes.", "",
+             f"- demonstrations: {s['demos_per_task']} per task from Meta-World's scripted experts "
+             f"(the paper: 35 from RL experts), 84x84 pixels, fast render setting",
+             f"- training: {s['train_steps']} steps at batch {s['batch_size']} (the paper: 600k), the paper's "
+             "architecture, bf16 autocast on CPU",
+             f"- wall time: {s['wall_s'] / 60:.1f} min (collect {t.get('collect demonstrations', 0):.0f} s, train "
+             f"{t.get('train', 0):.0f} s, evaluate {t.get('evaluate', 0):.0f} s)", "",
+             "Files: `results.md` (table), `success.png` (per-task chart), `training_curve.png`, `config.json` "
+             "(resolved config), `videos/`.", ""]
+    return "\n".join(lines) + "\n" + Path(s["files"]["markdown"]).read_text()
