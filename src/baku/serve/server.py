@@ -140,8 +140,13 @@ class PolicyServer:
             peer = "%s:%s" % ws.remote_address[:2] if ws.remote_address else "?"
             session = Session(self.metadata, slot, peer)
             self.sessions[session.id] = session
-            await self._send(ws, {"type": "hello", "version": P.PROTOCOL_VERSION, "session": session.id,
-                                  "metadata": self.metadata, "max_message_bytes": self.max_message_bytes})
+            try:
+                await self._send(ws, {"type": "hello", "version": P.PROTOCOL_VERSION, "session": session.id,
+                                      "metadata": self.metadata, "max_message_bytes": self.max_message_bytes})
+            except BaseException:  # the client left during the handshake: give the slot back
+                self.sessions.pop(session.id, None)
+                self.batcher.close(slot)
+                raise
             self.log(f"session {session.id} opened from {peer} (client {msg.get('client')!r}); "
                      f"{len(self.sessions)} active")
             return session
