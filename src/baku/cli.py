@@ -8,7 +8,8 @@ import argparse
 import importlib
 import sys
 
-COMMANDS = ["train", "info", "act", "synth", "collect", "eval", "serve", "record", "ablate", "demo"]
+COMMANDS = ["train", "info", "act", "synth", "collect", "eval", "serve", "record", "ablate", "demo", "import_data",
+            "export_data"]
 
 
 class UserError(Exception):
