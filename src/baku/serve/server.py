@@ -31,7 +31,7 @@ from typing import Callable
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
-from baku.policy import Policy
+from baku.policy import ObservationError, Policy
 from baku.serve import protocol as P
 from baku.serve.batcher import BatchedPolicy
 from baku.serve.session import Session
@@ -169,6 +169,18 @@ class PolicyServer:
                 self.log(f"session {session.id} closed after {session.requests} requests; "
                          f"{len(self.sessions)} active")
 
+    def _decode(self, session: Session, wire_obs: dict) -> dict:
+        """Decode one observation (decode pool). A new instruction is embedded here, so loading the
+        text encoder the first time never stalls the inference thread that every robot shares."""
+        obs = session.decode(wire_obs)
+        text = obs.get("instruction")
+        if isinstance(text, str) and text.strip() and self.policy.model.use_lang:
+            try:
+                self.policy.embed_instructions([text.strip()])
+            except ObservationError as e:
+                raise P.ProtocolError("bad_observation", str(e)) from None
+        return obs
+
     async def _respond(self, session: Session, raw) -> dict:
         """One request -> its reply (an error reply for anything malformed; never raises)."""
         t_recv = time.perf_counter()
@@ -189,7 +201,7 @@ class PolicyServer:
                 await loop.run_in_executor(self._decode_pool, self.batcher.reset, session.slot)
                 session.step = 0
                 return {"type": "reset", "id": rid}
-            obs = await loop.run_in_executor(self._decode_pool, session.decode, msg["obs"])
+            obs = await loop.run_in_executor(self._decode_pool, self._decode, session, msg["obs"])
             t_dec = time.perf_counter()
             action, chunk, t_start, batch = await asyncio.wrap_future(
                 self.batcher.submit(session.slot, obs, msg.get("return_chunk", False)))
