@@ -130,3 +130,13 @@ def test_ddp_two_processes_match_one(toy_dataset, tmp_path):
             den += float((d_one ** 2).sum())
     # Same samples, same loss normalization: only float summation order differs. Stated tolerance 1%.
     assert den > 0 and (num / den) ** 0.5 < 0.01, (num / den) ** 0.5
+
+
+def test_worker_processes_give_the_same_batches_as_the_thread(toy_dataset, tmp_path):
+    """data.num_workers=2 (DataLoader processes, uint8 images) trains exactly like the prefetch thread."""
+    a = train(_cfg(toy_dataset, tmp_path, "thread", 4, ("model.dropout=0.0", "train.threads=1")))
+    b = train(_cfg(toy_dataset, tmp_path, "workers", 4, ("model.dropout=0.0", "train.threads=1",
+                                                          "data.num_workers=2")))
+    wa, wb = load_weights(a), load_weights(b)
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=1e-5, atol=1e-6, msg=k)

@@ -186,7 +186,8 @@ def param_counts(model: BakuModel) -> dict[str, int]:
     """Parameters per module (trainable and frozen), as reported in README and tested."""
     n = lambda mod: sum(p.numel() for p in mod.parameters()) if mod is not None else 0  # noqa: E731
     counts = {
-        "vision": n(model.encoders) + n(model.merge), "language": n(model.lang_proj), "proprio": n(model.proprio_proj),
+        "vision": n(model.encoders), "token_merge": n(model.merge), "language": n(model.lang_proj),
+        "proprio": n(model.proprio_proj),
         "state": n(model.state_proj), "action_token": model.action_token.numel(), "trunk": n(model.trunk),
         "head": n(model.head),
     }
