@@ -112,6 +112,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads of the server (1: on a shared machine more threads spin and contend)")
     ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="server inference precision")
+    ap.add_argument("--max-batch", type=int, default=32, help="server micro-batching (1 = off)")
     ap.add_argument("--hz", type=float, default=10.0)
     ap.add_argument("--out", default="benchmarks/results/serve_latency.json")
     args = ap.parse_args()
@@ -123,17 +124,17 @@ def main() -> int:
     requests = 15 if args.quick else args.requests
     info = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": machine(),
             "note": "shared machine: other engineers' jobs were running; numbers are upper bounds",
-            "server_threads": args.threads, "precision": args.precision, "hz": args.hz, "requests_per_client": requests,
+            "server_threads": args.threads, "precision": args.precision, "max_batch": args.max_batch, "hz": args.hz, "requests_per_client": requests,
             "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
     print(f"# {info['command']}\n# {info['machine']['cpu']}, {info['machine']['cores']} cores, torch "
-          f"{info['machine']['torch']}, server threads {args.threads}, {args.precision}; load average at start "
+          f"{info['machine']['torch']}, server threads {args.threads}, {args.precision}, max batch {args.max_batch}; load average at start "
           f"{info['machine']['load_average_at_start'][0]:.1f} (shared machine)")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.models.split(","):
             ck = random_checkpoint(Path(tmp) / name, **MODELS[name])
             with ServerProcess(ck, "--quiet", "--no-new-instructions", "--precision", args.precision,
-                               threads=args.threads) as srv:
+                               "--max-batch", str(args.max_batch), threads=args.threads) as srv:
                 meta = PolicyClient(srv.url).metadata
                 for n in (int(x) for x in args.clients.split(",")):
                     for jpeg in (False, True):

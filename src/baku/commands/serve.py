@@ -29,6 +29,8 @@ def add_parser(sub) -> None:
     p.add_argument("--max-clients", type=int, default=64, help="concurrent sessions (default 64)")
     p.add_argument("--device", default="cpu", help="torch device for inference (cpu, cuda)")
     p.add_argument("--threads", type=int, default=0, help="torch compute threads (0 = torch's default)")
+    p.add_argument("--max-batch", type=int, default=32,
+                   help="requests of different robots run together in one forward pass (1 = no batching)")
     p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
                    help="inference precision (bf16 autocast: ~30%% faster on CPUs with bf16 support)")
     p.add_argument("--ensemble", choices=["exp", "open_loop", "first"],
@@ -65,8 +67,8 @@ def _is_loopback(host: str) -> bool:
 def run(args) -> int:
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port {args.port} is not a TCP port (0-65535)")
-    if args.max_message_mb <= 0 or args.max_clients < 1:
-        raise UserError("--max-message-mb must be > 0 and --max-clients >= 1")
+    if args.max_message_mb <= 0 or args.max_clients < 1 or args.max_batch < 1:
+        raise UserError("--max-message-mb must be > 0, --max-clients and --max-batch >= 1")
     token = _token(args)
     import torch
 
@@ -82,7 +84,8 @@ def run(args) -> int:
     d = policy.describe()
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     server = PolicyServer(policy, token=token, max_message_bytes=int(args.max_message_mb * (1 << 20)),
-                          max_clients=args.max_clients, log=log, precision=args.precision)
+                          max_clients=args.max_clients, log=log, precision=args.precision,
+                          max_batch=args.max_batch)
     if not _is_loopback(args.host) and token is None:
         print(f"baku serve: warning: listening on {args.host} without a token; anyone who can reach this port "
               "can drive your robot's policy (use --token-file)", file=sys.stderr)
