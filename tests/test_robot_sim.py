@@ -76,6 +76,35 @@ def test_loop_holds_and_aborts_without_actions():
     assert res.held_steps == 3 and len(res.actions) == 0 and "consecutive" in res.aborted
 
 
+class FailingController:
+    """Moves once, then the server refuses a request: the arm must be held, not left moving."""
+
+    def __init__(self):
+        self.k = 0
+
+    def reset(self, instruction):
+        pass
+
+    def act(self, obs):
+        self.k += 1
+        if self.k > 1:
+            raise RuntimeError("server said no")
+        return np.array([0.03, 0, 0, 0, 0, 0, 0], np.float32)
+
+
+def test_errors_in_the_loop_hold_the_robot():
+    robot = SimArm(**SMALL, realtime=True)
+    try:
+        with pytest.raises(RuntimeError, match="server said no"):
+            run_episode(robot, FailingController(), max_steps=5, realtime=True)
+        assert robot._traj is None  # the target trajectory was cancelled
+        p0 = robot.observe().proprio[:3]
+        time.sleep(0.15)
+        assert np.allclose(robot.observe().proprio[:3], p0)
+    finally:
+        robot.close()
+
+
 def test_scripted_recording_writes_episodes_with_instructions(tmp_path):
     robot = SimArm(**SMALL)
     summary = record(robot, lambda r: r.demonstrator(), tmp_path / "demos", episodes=4, max_steps=40,

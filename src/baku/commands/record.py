@@ -114,9 +114,16 @@ def run(args) -> int:
             make = factory
         from baku.robots.record import record
 
-        summary = record(robot, make, args.out, args.episodes, tasks=args.task, max_steps=args.max_steps,
-                         realtime=realtime, only_success=args.only_success, seed=args.seed,
-                         log=(lambda s: None) if args.json else print)
+        from baku_client import PolicyError
+
+        try:
+            summary = record(robot, make, args.out, args.episodes, tasks=args.task, max_steps=args.max_steps,
+                             realtime=realtime, only_success=args.only_success, seed=args.seed,
+                             log=(lambda s: None) if args.json else print)
+        except PolicyError as e:  # the robot was held; the episodes recorded so far were kept
+            raise UserError(f"the policy server refused a request ({e}); the robot was stopped") from None
+        except ValueError as e:  # an unknown --task, a robot that cannot tell its instruction
+            raise UserError(str(e)) from None
     finally:
         robot.close()
     if args.json:

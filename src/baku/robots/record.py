@@ -105,35 +105,14 @@ def run_episode(robot: RobotAdapter, controller: Controller, task: str | None = 
     controller.reset(instr)
     frames: dict[str, list] = {c: [] for c in robot.spec.cameras}
     proprio, actions = [], []
-    held = clipped = streak = 0
-    aborted = ""
     loop = FixedRateLoop(robot.spec.policy_hz) if realtime else None
     steps = loop.ticks(max_steps) if loop else range(max_steps)
-    for k in steps:
-        if k > 0:
-            obs = robot.observe()
-        a = controller.act(obs)
-        try:
-            a, was_clipped = (None, False) if a is None else robot.clip_action(a)
-        except ValueError:
-            a = None
-        if a is None:  # safety: never execute a missing or malformed action, keep the pose
-            robot.hold()
-            held += 1
-            streak += 1
-            if streak >= max_failures:
-                aborted = f"{streak} consecutive steps without a valid action"
-                break
-            continue
-        streak = 0
-        clipped += was_clipped
-        for c in frames:
-            frames[c].append(obs.images[c])
-        proprio.append(obs.proprio)
-        actions.append(a)
-        robot.send_action(a)
-        if stop_on_success and robot.success():
-            break
+    try:
+        aborted, held, clipped = _steps(robot, controller, obs, steps, frames, proprio, actions, max_failures,
+                                        stop_on_success)
+    except BaseException:
+        robot.hold()  # whatever went wrong (a server error, Ctrl-C), the arm must not keep moving
+        raise
     if realtime:
         time.sleep(1.0 / robot.spec.policy_hz)  # let the last target finish before judging
     robot.hold()
@@ -179,3 +158,35 @@ def record(robot: RobotAdapter, make_controller, out, episodes: int, tasks: list
             writer.close()
     return {"episodes": episodes, "kept": kept, "success_rate": succ / max(episodes, 1),
             "loop": last.loop if last else {}}
+
+
+def _steps(robot, controller, obs, steps, frames, proprio, actions, max_failures, stop_on_success):
+    """The step loop of run_episode; appends to frames/proprio/actions, returns (aborted, held, clipped)."""
+    held = clipped = streak = 0
+    aborted = ""
+    for k in steps:
+        if k > 0:
+            obs = robot.observe()
+        a = controller.act(obs)
+        try:
+            a, was_clipped = (None, False) if a is None else robot.clip_action(a)
+        except ValueError:
+            a = None
+        if a is None:  # safety: never execute a missing or malformed action, keep the pose
+            robot.hold()
+            held += 1
+            streak += 1
+            if streak >= max_failures:
+                aborted = f"{streak} consecutive steps without a valid action"
+                break
+            continue
+        streak = 0
+        clipped += was_clipped
+        for c in frames:
+            frames[c].append(obs.images[c])
+        proprio.append(obs.proprio)
+        actions.append(a)
+        robot.send_action(a)
+        if stop_on_success and robot.success():
+            break
+    return aborted, held, clipped
