@@ -24,6 +24,7 @@ def add_parser(sub) -> None:
                         "Evaluation uses the same setting as the dataset")
     p.add_argument("--camera", default=None, help="override the per-task camera (corner/corner3) for every task")
     p.add_argument("--tail", type=int, default=5, help="steps recorded after the first success")
+    p.add_argument("--no-images", action="store_true", help="state-only dataset (no rendering; for state policies)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -35,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
     from baku.suites.render import RenderBackendError
 
     cfg = CollectConfig(suite=args.suite, tasks=args.tasks, demos=args.demos, image_size=args.image_size,
-                        out=args.out, workers=args.workers, render=args.render, camera=args.camera, tail=args.tail)
+                        out=args.out, workers=args.workers, render=args.render, camera=args.camera, tail=args.tail,
+                        images=not args.no_images)
     try:
         summary = collect(cfg, progress=not args.no_progress)
     except (SuiteError, RenderBackendError) as e:

@@ -72,8 +72,9 @@ def markdown(results: dict) -> str:
                  f"**{_pct(lo)}-{_pct(hi)}** | | |")
     tm = results.get("timing", {})
     if tm:
-        lines += ["", f"Evaluation took {tm['wall_s']:.0f} s: {tm['env_steps']} env steps "
-                      f"({tm['steps_per_s']:.0f} steps/s with rendering and inference, "
+        lines += ["", f"Evaluation took {tm['wall_s']:.0f} s after {tm.get('startup_s', 0):.0f} s of start-up: "
+                      f"{tm['env_steps']} env steps ({tm['steps_per_s']:.0f} steps/s including "
+                      f"{'rendering and ' if tm.get('rendered', True) else ''}inference, "
                       f"{tm['episodes_per_min']:.1f} episodes/min; {tm['workers']} worker processes, "
                       f"{tm['envs']} parallel envs)."]
     return "\n".join(lines) + "\n"

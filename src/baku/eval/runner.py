@@ -119,22 +119,25 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     if cfg.ensemble:
         policy.mode = cfg.ensemble
     policy.reset(num_envs=n_slots)
-    args = (p["suite"], p["image_size"], p["render"], p["camera"])
+    # State policies need no images: skip rendering (and videos) entirely.
+    images = bool(policy.model.cameras)
+    args = (p["suite"], p["image_size"], p["render"], p["camera"], images)
     groups = [list(range(n_slots))] if n_workers <= 1 else [list(range(n_slots))[i::n_workers]
                                                              for i in range(n_workers)]
     videos = VideoWriter(Path(cfg.out) / "videos", fps=min(30.0, policy.spec.fps or 30.0)) if cfg.out and \
-        cfg.videos > 0 else None
+        cfg.videos > 0 and images else None
     workers: list = []
     results: dict[str, list[dict]] = {t: [] for t in p["tasks"]}
     queue = list(reversed(jobs))
     slot_job: dict[int, dict] = {}
-    t0, env_steps = time.perf_counter(), 0
+    t_start, env_steps = time.perf_counter(), 0
     bar = tqdm(total=len(jobs), desc=f"eval {p['suite']}", unit="ep", disable=not cfg.progress, dynamic_ncols=True)
     try:
         try:
             workers = [(LocalWorker if n_workers == 0 else ProcessWorker)(*args) for _ in groups]
         except WorkerError as e:
             raise (SuiteError if e.user else RuntimeError)(str(e)) from None
+        t0 = time.perf_counter()  # rates exclude worker start-up (imports, env construction)
 
         def start(slot: int) -> tuple | None:
             if not queue:
@@ -183,6 +186,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                     act_obs.append(obs)
                 if act_slots:
                     batch = {"images": {k: np.stack([o["images"][k] for o in act_obs]) for k in act_obs[0]["images"]},
+                             # (an empty dict for state policies)
                              "proprio": np.stack([o["proprio"] for o in act_obs]),
                              "state": np.stack([o["state"] for o in act_obs]),
                              "instruction": [o["instruction"] for o in act_obs]}
@@ -198,7 +202,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
         for w in workers:
             w.close()
     wall = time.perf_counter() - t0
-    return _collate(policy, p, cfg, results, wall, env_steps, n_workers, n_slots)
+    return _collate(policy, p, cfg, results, wall, env_steps, n_workers, n_slots, t0 - t_start)
 
 
 def _finish(j: dict, cfg: EvalConfig, results: dict, videos) -> None:
@@ -211,7 +215,7 @@ def _finish(j: dict, cfg: EvalConfig, results: dict, videos) -> None:
 
 
 def _collate(policy, p: dict, cfg: EvalConfig, results: dict, wall: float, env_steps: int, n_workers: int,
-             n_slots: int) -> dict[str, Any]:
+             n_slots: int, startup: float) -> dict[str, Any]:
     per_task = {}
     for t in p["tasks"]:
         rows = sorted(results[t], key=lambda r: r["episode"])
@@ -226,7 +230,8 @@ def _collate(policy, p: dict, cfg: EvalConfig, results: dict, wall: float, env_s
         "image_size": p["image_size"], "seeds": f"eval seeds 1e9 + {cfg.seed_offset} + k, k < {cfg.episodes}",
         "ensemble": policy.mode, "tasks": per_task, "mean": summarize(everything),
         "timing": {"wall_s": wall, "env_steps": env_steps, "steps_per_s": env_steps / wall if wall else 0.0,
-                   "episodes_per_min": 60 * n_eps / wall if wall else 0.0, "workers": n_workers, "envs": n_slots},
+                   "episodes_per_min": 60 * n_eps / wall if wall else 0.0, "workers": n_workers, "envs": n_slots,
+                   "startup_s": startup, "rendered": bool(policy.model.cameras)},
     }
 
 

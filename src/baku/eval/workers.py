@@ -22,11 +22,11 @@ import numpy as np
 class EnvHost:
     """Envs of one worker, one per slot, rebuilt when a slot moves to another task."""
 
-    def __init__(self, suite: str, image_size: int, render: str, camera: str | None):
+    def __init__(self, suite: str, image_size: int, render: str, camera: str | None, images: bool = True):
         from baku.suites import get_suite
 
         self.suite = get_suite(suite)
-        self.image_size, self.render, self.camera = image_size, render, camera
+        self.image_size, self.render, self.camera, self.images = image_size, render, camera, images
         self.envs: dict[int, Any] = {}
         self.tasks: dict[int, str] = {}
 
@@ -40,7 +40,7 @@ class EnvHost:
                     if slot in self.envs:
                         self.envs[slot].close()
                     self.envs[slot] = self.suite.make_env(task, image_size=self.image_size, render=self.render,
-                                                          camera=self.camera)
+                                                          camera=self.camera, images=self.images)
                     self.tasks[slot] = task
                 out.append((slot, self.envs[slot].reset(seed), False))
             elif kind == "step":

@@ -105,8 +105,9 @@ class Suite(abc.ABC):
         """Description of one task (raises SuiteError listing the valid names)."""
 
     @abc.abstractmethod
-    def make_env(self, task: str, image_size: int = 84, render: str = "fast", camera: str | None = None) -> SuiteEnv:
-        """A ready environment for ``task`` rendering ``image_size`` square images."""
+    def make_env(self, task: str, image_size: int = 84, render: str = "fast", camera: str | None = None,
+                 images: bool = True) -> SuiteEnv:
+        """A ready environment for ``task`` rendering ``image_size`` square images (none if not ``images``)."""
 
     def resolve_tasks(self, spec: str | list[str]) -> list[str]:
         """``"paper"`` / ``"mt10"`` / ``"a,b,c"`` / a list -> canonical task names, validated, in order."""

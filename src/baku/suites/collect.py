@@ -31,7 +31,7 @@ from baku.data.store import DatasetWriter, Episode
 from baku.suites import get_suite
 from baku.suites.base import SuiteError, demo_seed
 
-SETTINGS_KEYS = ("suite", "render", "image_size", "camera_override", "tail")
+SETTINGS_KEYS = ("suite", "render", "image_size", "camera_override", "tail", "images")
 
 
 @dataclass
@@ -51,6 +51,8 @@ class CollectConfig:
     """Steps recorded after the first success."""
     max_attempts: int = 0
     """Give up on a task after this many attempts (0 = 3 x demos + 10)."""
+    images: bool = True
+    """Render camera images (False: a state-only dataset, ~20x faster to collect)."""
 
 
 def _run_episode(env, seed: int, horizon: int, tail: int) -> tuple[Episode | None, int]:
@@ -72,7 +74,7 @@ def _run_episode(env, seed: int, horizon: int, tail: int) -> tuple[Episode | Non
     steps = len(actions)
     if success_at < 0:
         return None, steps
-    images = {cam: np.stack([f[cam] for f in frames]) for cam in frames[0]}
+    images = {cam: np.stack([f[cam] for f in frames]) for cam in frames[0]}  # {} for state-only
     ep = Episode(actions=np.stack(actions).astype(np.float32), instruction=env.task.instruction, images=images,
                  proprio=np.stack(proprio), state=np.stack(state), task=env.task.name,
                  meta={"seed": int(seed), "success_step": int(success_at), "camera": env.camera})
@@ -95,7 +97,8 @@ def _task_jobs(cfg: CollectConfig, suite, existing: list[dict]) -> list[dict]:
 def _work(cfg: CollectConfig, job: dict, emit) -> None:
     """Collect one task's missing demos; ``emit(kind, payload)`` reports each attempt."""
     suite = get_suite(cfg.suite)
-    env = suite.make_env(job["task"], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera)
+    env = suite.make_env(job["task"], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera,
+                         images=cfg.images)
     try:
         got, seed = 0, job["start"]
         while got < job["need"] and seed < job["max_attempts"]:
@@ -134,10 +137,11 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     if not cfg.out:
         raise SuiteError("an output path (--out) is required")
     # Fail fast (and clearly) on a bad camera or render backend before starting workers.
-    probe = suite.make_env(cfg.tasks[0], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera)
+    probe = suite.make_env(cfg.tasks[0], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera,
+                           images=cfg.images)
     probe.close()
     settings = {"suite": cfg.suite, "render": cfg.render, "image_size": cfg.image_size,
-                "camera_override": cfg.camera, "tail": cfg.tail}
+                "camera_override": cfg.camera, "tail": cfg.tail, "images": cfg.images}
     info = {**settings, "fps": suite.fps, "action_meaning": suite.action_meaning,
             "source": f"baku collect {cfg.suite} (scripted experts)", "goal_observable": True,
             "image_orientation": "rotated 180 degrees from MuJoCo's buffer (physically correct)",

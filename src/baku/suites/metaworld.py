@@ -47,7 +47,8 @@ def _import_metaworld():
 class MetaWorldEnv(SuiteEnv):
     """One goal-observable Meta-World v3 env with its own renderer and scripted expert."""
 
-    def __init__(self, task: TaskInfo, image_size: int = 84, render: str = "fast", camera: str | None = None):
+    def __init__(self, task: TaskInfo, image_size: int = 84, render: str = "fast", camera: str | None = None,
+                 images: bool = True):
         envs, policies = _import_metaworld()
         if render not in RENDER_SETTINGS:
             raise SuiteError(f"unknown render setting {render!r}; choose one of {list(RENDER_SETTINGS)}")
@@ -67,20 +68,22 @@ class MetaWorldEnv(SuiteEnv):
         self.camera = camera or task.camera
         # One image key for every task, whatever physical camera renders it: a multi-task
         # dataset needs the same keys in every episode (the camera is in the metadata).
-        self.cameras = [VIEW]
-        self._renderer = CameraRenderer(env.model, self.image_size)
-        try:
-            self._renderer.camera_id(self.camera)
-        except ValueError as e:
-            self._renderer.close()
-            raise SuiteError(f"Meta-World task {task.name}: {e}") from None
+        self.cameras = [VIEW] if images else []
+        mujoco = import_mujoco()
+        if mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, self.camera) < 0:
+            names = [env.model.camera(i).name for i in range(env.model.ncam)]
+            raise SuiteError(f"Meta-World task {task.name}: camera {self.camera!r} does not exist; cameras: "
+                             f"{', '.join(names)}")
+        # State-only use (state policies, state datasets) skips the renderer: ~20x faster.
+        self._renderer = CameraRenderer(env.model, self.image_size) if images else None
         self._expert = getattr(policies, policy_class_name(task.name[:-3]))()
         self._obs: np.ndarray | None = None
         self.t = 0
 
     def _observe(self) -> dict[str, Any]:
         o = self._obs
-        return {"images": {VIEW: self._renderer.render(self._env.data, self.camera)},
+        images = {VIEW: self._renderer.render(self._env.data, self.camera)} if self._renderer is not None else {}
+        return {"images": images,
                 "proprio": o[:4].astype(np.float32), "state": o.astype(np.float32),
                 "instruction": self.task.instruction}
 
@@ -109,7 +112,8 @@ class MetaWorldEnv(SuiteEnv):
         return np.clip(np.asarray(a, dtype=np.float32), -1.0, 1.0)
 
     def close(self) -> None:
-        self._renderer.close()
+        if self._renderer is not None:
+            self._renderer.close()
         try:
             self._env.close()
         except Exception:  # noqa: BLE001
@@ -147,9 +151,9 @@ class MetaWorldSuite(Suite):
         instruction, camera, horizon = TASKS[base]
         return TaskInfo(name=canon, instruction=instruction, camera=camera, horizon=horizon)
 
-    def make_env(self, task: str, image_size: int = 84, render: str = "fast", camera: str | None = None
-                 ) -> MetaWorldEnv:
-        return MetaWorldEnv(self.task(task), image_size=image_size, render=render, camera=camera)
+    def make_env(self, task: str, image_size: int = 84, render: str = "fast", camera: str | None = None,
+                 images: bool = True) -> MetaWorldEnv:
+        return MetaWorldEnv(self.task(task), image_size=image_size, render=render, camera=camera, images=images)
 
 
 register("metaworld", MetaWorldSuite)

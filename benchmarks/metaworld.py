@@ -1,0 +1,127 @@
+"""Meta-World multi-task benchmark: the paper's protocol, and CPU-budget variants that run here.
+
+Variants (``--variant``):
+
+- ``paper``: the paper's protocol as far as it can be reproduced: the 36 task names of its
+  appendix table (v3 ids), 35 demonstrations per task (here from Meta-World's scripted
+  experts, not the paper's RL experts), 84x84 pixels from the per-task corner camera,
+  batch 64, ``--steps`` (the paper: 600k; a GPU job), 10 evaluation episodes per task.
+- ``cpu-state``: every paper task, 35 demos, **state** observations (the 39-d Meta-World
+  state instead of pixels; no rendering), ``--steps`` (default 20k).
+- ``cpu-pixels``: pixels on a subset (default: the 5 ``easy`` tasks), ``--steps`` sized for
+  about 2 hours on 2 cores (default 12k).
+
+Prints per-task and mean success with 95% Wilson intervals and the training time, and
+writes everything to ``--out``/<variant>.json. Datasets are collected once under
+``--work`` and reused; runs resume.
+
+    python benchmarks/metaworld.py --variant cpu-state --steps 20000 --out benchmarks/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+
+VARIANTS = {
+    "paper": {"tasks": "paper", "obs": "pixels", "steps": 600_000},
+    "cpu-state": {"tasks": "paper", "obs": "state", "steps": 20_000},
+    "cpu-pixels": {"tasks": "easy", "obs": "pixels", "steps": 12_000},
+}
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import torch
+
+    return {"cpus": os.cpu_count(), "cpu": cpu, "torch": torch.__version__, "cuda": torch.cuda.is_available(),
+            "python": platform.python_version(), "load_avg_start": os.getloadavg()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--variant", choices=sorted(VARIANTS), default="cpu-state")
+    ap.add_argument("--tasks", default=None, help="override the variant's task set")
+    ap.add_argument("--steps", type=int, default=None, help="training steps (default per variant)")
+    ap.add_argument("--demos", type=int, default=35)
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--workers", type=int, default=1, help="collection/evaluation worker processes")
+    ap.add_argument("--work", default="benchmarks/.work/metaworld", help="datasets and runs")
+    ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("overrides", nargs="*", help="extra training overrides (section.key=value)")
+    a = ap.parse_args(argv)
+
+    from baku.config import apply_overrides, preset
+    from baku.eval.runner import EvalConfig, evaluate_policy
+    from baku.policy import Policy
+    from baku.suites.collect import CollectConfig, collect
+    from baku.train.checkpoint import read_meta
+    from baku.train.loop import train
+
+    v = VARIANTS[a.variant]
+    tasks, steps, obs = a.tasks or v["tasks"], a.steps or v["steps"], v["obs"]
+    work = Path(a.work)
+    header = {"command": " ".join(shlex.quote(x) for x in [sys.executable, *sys.argv]), "variant": a.variant,
+              "machine": machine(), "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+    print(f"# {header['command']}\n# {header['machine']}", flush=True)
+    data = work / f"data-{tasks.replace(',', '+')}-{a.demos}-{obs}"
+    t0 = time.perf_counter()
+    col = collect(CollectConfig(tasks=tasks, demos=a.demos, image_size=84, out=str(data), workers=a.workers,
+                                images=obs == "pixels"))
+    t_collect = time.perf_counter() - t0
+    run_name = f"{a.variant}-{tasks.replace(',', '+')}-{steps}"
+    over = [f"data.path={data}", f"train.steps={steps}", f"train.batch_size={a.batch_size}",
+            f"train.out_dir={work / 'runs'}", f"train.run_name={run_name}", f"train.save_every={max(1000, steps // 5)}"]
+    if obs == "state":
+        over += ["data.obs=state"]
+    cfg = apply_overrides(preset("metaworld"), over + list(a.overrides))
+    run_dir = work / "runs" / run_name
+    done = read_meta(run_dir)["step"] if (run_dir / "checkpoints" / "latest").exists() else 0
+    t0 = time.perf_counter()
+    if done < steps:
+        train(cfg, resume=str(run_dir) if done else None)
+    t_train = time.perf_counter() - t0
+    policy = Policy.from_checkpoint(run_dir)
+    res = evaluate_policy(policy, EvalConfig(episodes=a.episodes, workers=a.workers, videos=0))
+    out = {**header, "tasks": list(res["tasks"]), "demos_per_task": a.demos, "observation": obs, "steps": steps,
+           "batch_size": a.batch_size, "collect_s": t_collect, "train_s": t_train, "eval_s": res["timing"]["wall_s"],
+           "expert_success": {t: s["success_rate"] for t, s in col["expert"].items()},
+           "results": {t: {k: r[k] for k in ("successes", "episodes", "rate", "ci95")} for t, r in res["tasks"].items()},
+           "mean": res["mean"], "eval_timing": res["timing"], "load_avg_end": os.getloadavg(),
+           "paper_mean": 0.79}
+    Path(a.out).mkdir(parents=True, exist_ok=True)
+    path = Path(a.out) / f"metaworld-{a.variant}.json"
+    path.write_text(json.dumps(out, indent=1))
+    print(table(out))
+    print(f"wrote {path}")
+    return 0
+
+
+def table(out: dict) -> str:
+    lines = [f"| task | success | 95% CI |", "|---|---|---|"]
+    for t, r in out["results"].items():
+        lines.append(f"| {t} | {r['successes']}/{r['episodes']} | {r['ci95'][0]:.2f}-{r['ci95'][1]:.2f} |")
+    m = out["mean"]
+    lines.append(f"| **mean** | **{m['rate']:.3f}** | {m['ci95'][0]:.2f}-{m['ci95'][1]:.2f} |")
+    lines.append(f"\n{out['variant']}: {out['observation']}, {len(out['tasks'])} tasks, {out['demos_per_task']} demos, "
+                 f"{out['steps']} steps x batch {out['batch_size']}; collect {out['collect_s']:.0f} s, train "
+                 f"{out['train_s']:.0f} s, eval {out['eval_s']:.0f} s (paper, pixels, 600k steps: 0.79)")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
