@@ -1,0 +1,1 @@
+"""Importers and exporters between baku datasets and other formats (LIBERO/robomimic HDF5, LeRobot)."""
