@@ -94,7 +94,8 @@ def run(args) -> int:
 
             try:
                 client = PolicyClient(args.url, token=args.token or os.environ.get("BAKU_SERVE_TOKEN"),
-                                      timeout=args.timeout, jpeg_quality=args.jpeg_quality or None)
+                                      timeout=args.timeout, connect_timeout=max(2 * args.timeout, 1.0),
+                                      jpeg_quality=args.jpeg_quality or None)
             except (PolicyUnavailable, PolicyError) as e:
                 raise UserError(f"--url {args.url}: {e}") from None
             _check_fit(client.metadata, robot)
