@@ -4,6 +4,7 @@ kind, a fuzz run, token refusal, size limit, and per-connection ensembling state
 from __future__ import annotations
 
 import threading
+import time
 
 import msgpack
 import numpy as np
@@ -262,3 +263,59 @@ def test_batcher_one_bad_request_does_not_fail_its_batch(checkpoint):
         assert alone[0][1].shape == (CHUNK, ADIM)
     finally:
         bp.shutdown()
+
+
+def test_frame_over_the_hard_limit_closes_only_that_connection(server, client):
+    other = PolicyClient(server.url, token=TOKEN, timeout=10)
+    from baku_client import PolicyUnavailable
+
+    with pytest.raises(PolicyUnavailable):  # 4x the limit is never buffered: the websocket layer closes it
+        client.send_raw(b"\x00" * (5 * 65536))
+    assert other.infer(obs(5))["action"].shape == (ADIM,)  # everyone else is unaffected
+    assert client.infer(obs(5))["action"].shape == (ADIM,)  # and the client reconnects by itself
+    other.close()
+
+
+@pytest.fixture()
+def small_server(checkpoint):
+    """An in-process server (thread) with 2 slots and a 0.5 s handshake timeout."""
+    import asyncio
+
+    from baku.policy import Policy
+    from baku.serve.server import PolicyServer
+
+    srv = PolicyServer(Policy.from_checkpoint(checkpoint), max_clients=2, handshake_timeout=0.5, log=lambda s: None)
+    ready, box = threading.Event(), {}
+
+    def run():
+        async def main():
+            box["loop"], box["stop"] = asyncio.get_running_loop(), asyncio.Event()
+            await srv.serve("127.0.0.1", 0, ready=lambda port: ready.set(), stop=box["stop"])
+
+        asyncio.run(main())
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    assert ready.wait(30)
+    yield srv, f"ws://127.0.0.1:{srv.port}"
+    box["loop"].call_soon_threadsafe(box["stop"].set)
+    t.join(10)
+    srv.close()
+
+
+def test_server_full_and_silent_clients_are_refused(small_server):
+    from websockets.sync.client import connect
+
+    srv, url = small_server
+    a, b = PolicyClient(url), PolicyClient(url)
+    with pytest.raises(PolicyError) as e:
+        PolicyClient(url)
+    assert e.value.code == "server_full" and e.value.fatal
+    b.close()
+    time.sleep(0.2)
+    c = PolicyClient(url)  # the slot was given back
+    assert c.infer(obs(6))["action"].shape == (ADIM,) and a.ping() > 0
+    a.close(), c.close()
+    with connect(url) as ws:  # connects but never says hello
+        reply = P.unpack(ws.recv(timeout=5))
+    assert reply["code"] == "not_ready" and reply["fatal"]
