@@ -132,12 +132,17 @@ def test_realtime_controller_thread_runs_at_100hz():
 
 @pytest.fixture(scope="module")
 def sim_checkpoint(tmp_path_factory):
-    """collect (scripted demos) -> a checkpoint with that data's layout (random weights: no training time)."""
-    from baku.serve.random_checkpoint import random_checkpoint
+    """collect (scripted demos through the adapter) -> train (the real trainer, a few steps) -> checkpoint."""
+    from baku.config import apply_overrides, preset
+    from baku.train.checkpoint import resolve
+    from baku.train.loop import train
 
     root = tmp_path_factory.mktemp("e2e")
-    record(SimArm(**SMALL), lambda r: r.demonstrator(), root / "demos", episodes=2, max_steps=40, log=lambda s: None)
-    return random_checkpoint(root / "ckpt", data=str(root / "demos"), overrides=["data.chunk=10"])
+    record(SimArm(**SMALL), lambda r: r.demonstrator(), root / "demos", episodes=4, max_steps=40, log=lambda s: None)
+    cfg = apply_overrides(preset("tiny"), [f"data.path={root / 'demos'}", f"train.out_dir={root / 'runs'}",
+                                           "train.run_name=sim", "train.steps=3", "train.progress=false",
+                                           "data.val_fraction=0"])
+    return resolve(train(cfg))
 
 
 # The robot process runs with torch (and the policy code) made unimportable: a robot computer needs neither.
