@@ -1,7 +1,10 @@
 """Inference latency of every action head inside the paper-sized Meta-World BAKU model (batch 1, CPU).
 
-Command (as run for the committed results; the 2-core machine was shared with other jobs):
-    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/head_latency.py --threads 2 --reps 30
+Commands (as run for the committed results; the 2-core machine was shared with other jobs,
+load average 3-9, so read the medians as upper bounds; with 2 threads, contention makes
+the numbers several times worse than with 1):
+    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/head_latency.py --threads 2 --reps 20
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/head_latency.py --threads 1 --reps 20
 Machine: 2 vCPU AMD EPYC (shared), no GPU, torch 2.13.0+cpu.
 
 Model: ``preset("metaworld")`` (1 camera 84x84, no proprio, chunk 10, 4-d actions, GPT trunk
@@ -10,7 +13,8 @@ Model: ``preset("metaworld")`` (1 camera 84x84, no proprio, chunk 10, 4-d action
 times ``BakuModel.predict`` (encoder + trunk + head, fp32, inference mode) and the head alone
 on a [1, 1, 256] feature, and reports median / p90 in ms against the 100 ms control budget
 (10 Hz). The diffusion head is timed for several denoising settings (DDIM 10 is the default;
-DDPM 100 is the reference's). Prints a table and writes benchmarks/results/head_latency.json.
+DDPM 100 is the reference's). Prints a table and writes
+benchmarks/results/head_latency_<threads>t.json.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ def build(head: str) -> BakuModel:
     return BakuModel(cfg, spec, stats).eval()
 
 
-def timed(fn, reps: int, warmup: int = 3) -> dict[str, float]:
+def timed(fn, reps: int, warmup: int = 2) -> dict[str, float]:
     for _ in range(warmup):
         fn()
     ms = []
@@ -57,8 +61,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=30)
     ap.add_argument("--heads", default="mlp,gmm,bet,vqbet,diffusion")
-    ap.add_argument("--out", default="benchmarks/results/head_latency.json")
+    ap.add_argument("--out", default="", help="JSON path (default benchmarks/results/head_latency_<threads>t.json)")
     args = ap.parse_args()
+    args.out = args.out or f"benchmarks/results/head_latency_{args.threads}t.json"
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     batch = {"images": torch.randint(0, 256, (1, 1, 1, 84, 84, 3), dtype=torch.uint8),
@@ -71,13 +76,14 @@ def main() -> None:
         for sampler, steps in settings:
             if sampler is not None:
                 model.head.sampler, model.head.inference_steps = sampler, steps
+            reps = args.reps if (steps or 0) <= 25 else max(5, args.reps // 4)  # DDPM-100 takes seconds per call
             with torch.inference_mode():
-                full = timed(lambda: model.predict(batch), args.reps)
-                head = timed(lambda: model.head.predict(feat), args.reps)
+                full = timed(lambda: model.predict(batch), reps)
+                head = timed(lambda: model.head.predict(feat), reps)
             label = name if sampler is None else f"diffusion ({sampler} {steps} steps)"
             rows.append({"head": name, "setting": label, "denoising_steps": steps, "sampler": sampler,
                          "head_params": param_counts(model)["head"], "total_params": param_counts(model)["total"],
-                         "model": full, "head_only": head, "within_budget": full["p90_ms"] < BUDGET_MS})
+                         "reps": reps, "model": full, "head_only": head, "within_budget": full["p90_ms"] < BUDGET_MS})
             print(f"{label:32s} model {full['median_ms']:7.1f} ms (p90 {full['p90_ms']:7.1f})   "
                   f"head {head['median_ms']:7.2f} ms   head params {rows[-1]['head_params']:>9,}", flush=True)
     header = {"command": f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '')} .venv/bin/python "
@@ -86,11 +92,11 @@ def main() -> None:
                          "other jobs while measured", "torch": torch.__version__, "threads": args.threads,
               "load_average_at_start": os.getloadavg(), "batch": 1, "budget_ms": BUDGET_MS,
               "model": "preset metaworld: 1 camera 84x84, chunk 10, action_dim 4, GPT 8x256, fp32"}
-    print(f"\n| head | model median ms | p90 ms | head only ms | within {BUDGET_MS:.0f} ms |")
-    print("|---|---|---|---|---|")
+    print(f"\n| head | model median ms | p90 ms | min ms | head only median ms | p90 within {BUDGET_MS:.0f} ms |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['setting']} | {r['model']['median_ms']:.1f} | {r['model']['p90_ms']:.1f} | "
-              f"{r['head_only']['median_ms']:.2f} | {'yes' if r['within_budget'] else 'no'} |")
+              f"{r['model']['min_ms']:.1f} | {r['head_only']['median_ms']:.2f} | {'yes' if r['within_budget'] else 'no'} |")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"header": header, "rows": rows}, indent=2))
     print(f"wrote {args.out}")
