@@ -8,6 +8,8 @@ folder) skips the episodes already committed, so an import is resumable and idem
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Iterable
 
 import numpy as np
@@ -104,6 +106,18 @@ def concat_lowdim(parts: list[np.ndarray], T: int, names: list[str], where: str)
             raise DatasetError(f"{where}: key {name!r} has shape {arr.shape}, expected [{T}, D] like the actions")
         cols.append(arr.astype(np.float32, copy=False))
     return np.concatenate(cols, axis=1)
+
+
+def check_resume(out: Path, settings: dict) -> None:
+    """Refuse to continue a dataset imported with other options (its episodes would not match)."""
+    for root in (out, out.with_name(out.name + ".partial")):
+        meta = root / "meta.json"
+        if meta.exists():
+            old = json.loads(meta.read_text()).get("info", {}).get("import")
+            if old is not None and old != settings:
+                diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
+                raise DatasetError(f"{root} was imported with other options {diff} (old, new); "
+                                   "re-run with the same options or choose another --out")
 
 
 class ResumeIndex:

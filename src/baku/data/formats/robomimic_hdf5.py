@@ -39,8 +39,8 @@ from typing import Any
 
 import numpy as np
 
-from baku.data.formats.common import (FLIPS, ResumeIndex, camera_name, concat_lowdim, orient, progress, resize,
-                                      unknown_key)
+from baku.data.formats.common import (FLIPS, ResumeIndex, camera_name, check_resume, concat_lowdim, orient, progress,
+                                      resize, unknown_key)
 from baku.data.store import DatasetError, DatasetWriter, Episode
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -276,18 +276,6 @@ def plan(src: str | Path, opts: Hdf5Options) -> list[_Plan]:
 def _settings(opts: Hdf5Options, cameras: dict[str, str]) -> dict:
     return {"preset": opts.preset, "cameras": cameras, "proprio": opts.proprio, "state": opts.state,
             "flip": opts.flip, "image_size": opts.image_size, "filter_key": opts.filter_key}
-
-
-def check_resume(out: Path, settings: dict) -> None:
-    """Refuse to continue a dataset imported with other options (its episodes would not match)."""
-    for root in (out, out.with_name(out.name + ".partial")):
-        meta = root / "meta.json"
-        if meta.exists():
-            old = json.loads(meta.read_text()).get("info", {}).get("import")
-            if old is not None and old != settings:
-                diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
-                raise DatasetError(f"{root} was imported with other options {diff} (old, new); "
-                                   "re-run with the same options or choose another --out")
 
 
 def import_hdf5(src: str | Path, out: str | Path, opts: Hdf5Options | None = None) -> dict:
