@@ -54,6 +54,7 @@ def machine() -> dict:
 
 def one_setting(url: str, meta: dict, clients: int, jpeg: bool, requests: int, hz: float) -> dict:
     from baku_client import FixedRateLoop, PolicyClient
+    from baku_client import protocol as P
 
     rng = np.random.default_rng(0)
     size = meta["image_size"]
@@ -92,8 +93,7 @@ def one_setting(url: str, meta: dict, clients: int, jpeg: bool, requests: int, h
     [t.join() for t in threads]
     cat = lambda k: np.concatenate([r[k] for r in results])  # noqa: E731
     rtt = cat("rtt")
-    wire = len(__import__("baku_client").protocol.pack(
-        {"obs": __import__("baku_client").protocol.encode_obs(obs, 90 if jpeg else None)}))
+    wire = len(P.pack({"obs": P.encode_obs(obs, 90 if jpeg else None)}))
     return {"clients": clients, "images": "jpeg" if jpeg else "raw", "request_bytes": wire, "n": int(rtt.size),
             "rtt_p50_ms": float(np.percentile(rtt, 50)), "rtt_p95_ms": float(np.percentile(rtt, 95)),
             "rtt_p99_ms": float(np.percentile(rtt, 99)), "infer_p50_ms": float(np.percentile(cat("infer"), 50)),
@@ -124,10 +124,12 @@ def main() -> int:
     requests = 15 if args.quick else args.requests
     info = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": machine(),
             "note": "shared machine: other engineers' jobs were running; numbers are upper bounds",
-            "server_threads": args.threads, "precision": args.precision, "max_batch": args.max_batch, "hz": args.hz, "requests_per_client": requests,
+            "server_threads": args.threads, "precision": args.precision, "max_batch": args.max_batch,
+            "hz": args.hz, "requests_per_client": requests,
             "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
     print(f"# {info['command']}\n# {info['machine']['cpu']}, {info['machine']['cores']} cores, torch "
-          f"{info['machine']['torch']}, server threads {args.threads}, {args.precision}, max batch {args.max_batch}; load average at start "
+          f"{info['machine']['torch']}, server threads {args.threads}, {args.precision}, max batch "
+          f"{args.max_batch}; load average at start "
           f"{info['machine']['load_average_at_start'][0]:.1f} (shared machine)")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -142,7 +142,8 @@ def decode_jpeg(data: bytes, expect_hw: tuple[int, int] | None = None, where: st
     except ProtocolError:
         raise
     except Exception as e:  # Pillow raises many types for corrupt data
-        raise ProtocolError("bad_encoding", f"key '{where}' is not a decodable JPEG ({type(e).__name__}: {e})") from None
+        raise ProtocolError("bad_encoding",
+                            f"key '{where}' is not a decodable JPEG ({type(e).__name__}: {e})") from None
     return arr
 
 

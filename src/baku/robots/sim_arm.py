@@ -96,8 +96,9 @@ class SimArm(RobotAdapter):
     def privileged(self) -> dict:
         """Simulator-only ground truth (for scripted demonstrations and success checks)."""
         with self._lock:
-            return {"pos": self.pos.copy(), "gripper": self.gripper, "cubes": {k: v.copy() for k, v in self.cubes.items()},
-                    "held": self.held, "task": self.task}
+            cubes = {k: v.copy() for k, v in self.cubes.items()}
+            return {"pos": self.pos.copy(), "gripper": self.gripper, "cubes": cubes, "held": self.held,
+                    "task": self.task}
 
     def demonstrator(self, seed: int = 0) -> "ScriptedPicker":
         """The scripted expert ``baku record --controller scripted`` uses."""
