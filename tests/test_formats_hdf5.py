@@ -170,3 +170,14 @@ def test_bad_input_messages(tmp_path):
     with pytest.raises(DatasetError, match="no such file"):
         import_hdf5(tmp_path / "missing", tmp_path / "o6")
     assert not (tmp_path / "o1").exists() and not (tmp_path / "o1.partial").exists()  # checked before writing
+
+
+def test_cli_import_libero(tmp_path, capsys):
+    from baku.cli import main
+
+    write_libero(tmp_path / LIBERO_NAME)
+    assert main(["import", "libero", str(tmp_path), "--out", str(tmp_path / "out"), "--image-size", "8"]) == 0
+    assert "2 episodes (2 imported now, 0 already there)" in capsys.readouterr().out
+    assert EpisodeStore(tmp_path / "out").keys["images.agentview"]["shape"] == [8, 8, 3]
+    assert main(["import", "libero", str(tmp_path), "--out", str(tmp_path / "o2"), "--cameras", "front_rgb"]) == 2
+    assert "valid image keys: agentview_rgb, eye_in_hand_rgb" in capsys.readouterr().err
