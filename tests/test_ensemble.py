@@ -63,3 +63,11 @@ def test_open_loop_executor_queries_every_q_steps():
             chunk = np.arange(t, t + 3, dtype=np.float32).reshape(1, 3, 1)
         acts.append(float(ex.update(chunk, np.flatnonzero(need))[0, 0]))
     assert queries == 3 and acts == [0, 1, 2, 3, 4, 5, 6]
+
+
+def test_open_loop_subset_of_envs_advances_only_those():
+    ex = ChunkExecutor(2, 2, 1)
+    ex.update(np.array([[[1.0], [2.0]], [[5.0], [6.0]]]), [0, 1], [0, 1])
+    assert ex.update(None, [], [0]).ravel().tolist() == [2.0]  # env 1 did not step
+    assert ex.needs_query().tolist() == [True, False]
+    assert ex.update(None, [], [1]).ravel().tolist() == [6.0]

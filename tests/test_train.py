@@ -140,3 +140,18 @@ def test_worker_processes_give_the_same_batches_as_the_thread(toy_dataset, tmp_p
     wa, wb = load_weights(a), load_weights(b)
     for k in wa:
         torch.testing.assert_close(wa[k], wb[k], rtol=1e-5, atol=1e-6, msg=k)
+
+
+def test_ensembling_modes_through_the_policy(tiny_checkpoint):
+    obs = _obs(0.5, [INSTRUCTIONS["right"]])
+    first = Policy.from_checkpoint(tiny_checkpoint, ensemble="open_loop")
+    chunk = first.predict_chunk(obs)[0]
+    first.reset(num_envs=1)
+    got = np.stack([first.act(_obs(0.5 + 0.01 * t, [INSTRUCTIONS["right"]]))[0] for t in range(first.chunk)])
+    np.testing.assert_allclose(got, chunk, rtol=1e-5)  # the first chunk, executed open-loop
+    one = Policy.from_checkpoint(tiny_checkpoint, ensemble="first")
+    one.reset(num_envs=1)
+    np.testing.assert_allclose(one.act(obs)[0], chunk[0], rtol=1e-5)
+    exp = Policy.from_checkpoint(tiny_checkpoint)  # exp: the first step has one candidate chunk
+    exp.reset(num_envs=1)
+    np.testing.assert_allclose(exp.act(obs)[0], chunk[0], rtol=1e-5)

@@ -70,12 +70,14 @@ class ChunkExecutor:
     def needs_query(self) -> np.ndarray:
         return self.pos >= self.q
 
-    def update(self, chunks: np.ndarray | None, env_ids=None) -> np.ndarray:
-        """Store new chunks for ``env_ids`` (those that needed one), return every env's action."""
+    def update(self, chunks: np.ndarray | None, query_ids=None, step_ids=None) -> np.ndarray:
+        """Store new chunks [len(query_ids), q, A] for the envs that needed one, then return the actions
+        [len(step_ids), A] of the envs stepped now (default all) and advance only those."""
         if chunks is not None and len(chunks):
-            ids = np.asarray(env_ids)
+            ids = np.asarray(query_ids)
             self.buf[ids] = chunks
             self.pos[ids] = 0
-        out = self.buf[np.arange(len(self.pos)), np.minimum(self.pos, self.q - 1)].copy()
-        self.pos += 1
+        ids = np.arange(len(self.pos)) if step_ids is None else np.asarray(step_ids)
+        out = self.buf[ids, np.minimum(self.pos[ids], self.q - 1)].copy()
+        self.pos[ids] += 1
         return out

@@ -210,9 +210,8 @@ class Policy:
                 sub = {k: v[torch.from_numpy(need)] for k, v in batch.items()}
                 with torch.inference_mode():
                     chunks = self.model.predict(sub).cpu().numpy()
-            full = self._exec.update(chunks, ids[need])
             self.last_chunk = chunks
-            return full[ids]
+            return self._exec.update(chunks, ids[need], ids)
         with torch.inference_mode():
             chunks = self.model.predict(batch).cpu().numpy()
         self.last_chunk = chunks
