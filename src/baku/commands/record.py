@@ -23,6 +23,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser("record", help="run a robot with a scripted/teleop/policy controller; record episodes")
     p.add_argument("out", nargs="?", help="dataset folder to write or append to (omit to record nothing)")
     p.add_argument("--robot", default="sim", help="'sim' or package.module:RobotAdapterClass (default sim)")
+    p.add_argument("--robot-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="keyword argument for the robot's constructor (repeat; VALUE parsed as JSON if it can be)")
     p.add_argument("--controller", default="scripted", help="scripted | policy | package.module:Factory")
     p.add_argument("--url", default="ws://127.0.0.1:8765", help="policy server (--controller policy)")
     p.add_argument("--token", help="policy server token (default $BAKU_SERVE_TOKEN)")
@@ -50,8 +52,16 @@ def _robot(args, realtime: bool):
     except ValueError as e:
         raise UserError(str(e)) from None
     kw = {}
+    for item in args.robot_arg:
+        key, sep, value = item.partition("=")
+        if not sep or not key.isidentifier():
+            raise UserError(f"--robot-arg {item!r} must look like KEY=VALUE")
+        try:
+            kw[key] = json.loads(value)
+        except json.JSONDecodeError:
+            kw[key] = value  # a plain string, e.g. an IP address
     if args.robot == "sim":
-        kw = {"realtime": realtime, "seed": args.seed}
+        kw.update(realtime=realtime, seed=args.seed)
         if args.cameras:
             kw["cameras"] = [c.strip() for c in args.cameras.split(",") if c.strip()]
         if args.image_size:
