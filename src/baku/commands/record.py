@@ -98,9 +98,8 @@ def run(args) -> int:
     robot = _robot(args, realtime)
     try:
         if policy:
+            from baku.robots.record import PolicyController  # (first: it makes baku_client importable)
             from baku_client import PolicyClient, PolicyError, PolicyUnavailable
-
-            from baku.robots.record import PolicyController
 
             try:
                 client = PolicyClient(args.url, token=args.token or os.environ.get("BAKU_SERVE_TOKEN"),

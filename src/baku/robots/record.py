@@ -21,6 +21,7 @@ from typing import Protocol
 
 import numpy as np
 
+import baku.serve.protocol  # noqa: F401  (makes baku_client importable from a source checkout)
 from baku.data.store import DatasetWriter, Episode
 from baku.robots.adapter import RobotAdapter, RobotObservation
 
