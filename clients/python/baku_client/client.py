@@ -55,6 +55,8 @@ class PolicyTimeout(TimeoutError):
 class PolicyClient:
     """A connection to one policy server; one robot (one episode stream) per client.
 
+    Not thread-safe: use one client per control loop (several robots = several clients).
+
     url: ``ws://host:port``; token: the server's shared secret (``--token``) or None.
     timeout: seconds to wait for each reply; connect_timeout: seconds to open a connection.
     jpeg_quality: compress camera frames as JPEG (needs Pillow) or None to send raw uint8.
