@@ -29,6 +29,10 @@ import sys
 import time
 from pathlib import Path
 
+# Run as ``python benchmarks/metaworld.py``, this folder is sys.path[0] and this file would
+# shadow the ``metaworld`` package: drop the folder from the path.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
 VARIANTS = {
     "paper": {"tasks": "paper", "obs": "pixels", "steps": 600_000},
     "cpu-state": {"tasks": "paper", "obs": "state", "steps": 20_000},

@@ -101,3 +101,17 @@ def test_eval_cli_rejects_tasks_not_trained(mw_checkpoint, capsys, tmp_path):
     assert "reach-v3" in err and "drawer-close-v3" in err
     assert main(["eval", str(ckpt), "--tasks", "nosuchtask", "--out", str(tmp_path), "--no-progress"]) == 2
     assert "Valid tasks" in capsys.readouterr().err
+
+
+def test_background_eval_logs_results(mw_checkpoint, tmp_path):
+    from baku.eval.background import BackgroundEval
+
+    ckpt, _ = mw_checkpoint
+    bg = BackgroundEval(tmp_path, every=10, episodes=1, horizon=3)
+    assert not bg.maybe_start(5, ckpt)  # not a multiple of every
+    assert bg.maybe_start(10, ckpt)
+    assert not bg.maybe_start(10, ckpt) or not bg.running  # one at a time
+    row = bg.poll(wait=True)
+    assert row["eval_step"] == 10 and 0 <= row["eval_success"] <= 1, row
+    assert "eval_success/drawer-close-v3" in row
+    assert (tmp_path / "evals" / "step_00000010" / "results.json").exists()

@@ -22,9 +22,10 @@ from pathlib import Path
 
 class BackgroundEval:
     def __init__(self, run_dir: str | os.PathLike, every: int, tasks: str = "", episodes: int = 2,
-                 videos: int = 0, workers: int = 0):
+                 videos: int = 0, workers: int = 0, horizon: int = 0):
         self.run_dir, self.every = Path(run_dir), int(every)
         self.tasks, self.episodes, self.videos, self.workers = tasks, episodes, videos, workers
+        self.horizon = horizon
         self._proc: subprocess.Popen | None = None
         self._step = -1
         self._out: Path | None = None
@@ -39,6 +40,8 @@ class BackgroundEval:
                str(self._out), "--no-progress", "--json"]
         if self.tasks:
             cmd += ["--tasks", self.tasks]
+        if self.horizon:
+            cmd += ["--horizon", str(self.horizon)]
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         self._out.mkdir(parents=True, exist_ok=True)
         log = open(self._out / "eval.log", "w")
