@@ -42,6 +42,10 @@ def run(args: argparse.Namespace) -> int:
         summary = collect(cfg, progress=not args.no_progress)
     except (SuiteError, RenderBackendError) as e:
         raise UserError(str(e)) from None
+    except KeyboardInterrupt:
+        print(f"baku collect: interrupted; every finished episode is kept in {args.out}.partial. Re-run the same "
+              "command to resume.")
+        return 130
     print(format_summary(summary))
     return 0 if not summary["short"] else 1
 
