@@ -172,7 +172,16 @@ def test_round_trip_png_exact(tmp_path):
     assert [(e["dataset_from_index"], e["dataset_to_index"]) for e in eps] == [(0, 4), (4, 9), (9, 15)]
     stats = json.loads((tmp_path / "lr" / "meta" / "stats.json").read_text())
     assert np.array(stats["observation.images.front"]["mean"]).shape == (3, 1, 1) and "q01" in stats["action"]
+    allf = np.concatenate([frames(4 + i, seed=i) for i in range(3)]).reshape(-1, 3) / 255.0
+    np.testing.assert_allclose(np.ravel(stats["observation.images.front"]["mean"]), allf.mean(0), rtol=1e-9)
+    np.testing.assert_allclose(np.ravel(stats["observation.images.front"]["std"]), allf.std(0), rtol=1e-6)
+    np.testing.assert_allclose(np.ravel(stats["observation.images.front"]["max"]), allf.max(0))
     import_lerobot(tmp_path / "lr", tmp_path / "back", LeRobotOptions(progress=False))
+    export_lerobot(src, tmp_path / "lr_split", image_format="png", data_file_mb=1e-3)  # a data file per episode
+    assert len(list((tmp_path / "lr_split" / "data" / "chunk-000").glob("file-*.parquet"))) == 3
+    import_lerobot(tmp_path / "lr_split", tmp_path / "back_split", LeRobotOptions(progress=False))
+    assert [e["meta"]["source_file"] for e in EpisodeStore(tmp_path / "back_split").episodes] == [
+        f"data/chunk-000/file-{i:03d}.parquet" for i in range(3)]
     a, b = EpisodeStore(src), EpisodeStore(tmp_path / "back")
     assert b.cameras == a.cameras and b.instructions == a.instructions and b.info["fps"] == 15
     for i in range(3):

@@ -171,7 +171,7 @@ class LeRobotSource:
             path = self.root / rel
             if not path.exists():
                 raise DatasetError(f"{path}: data file is missing (episode {min(eps)})")
-            pf = pq.ParquetFile(path)
+            pf = pq.ParquetFile(path, pre_buffer=False)  # pre-buffering reads far ahead: +100 MB on PNG data
             missing = [c for c in columns if c not in pf.schema_arrow.names]
             if missing:
                 raise DatasetError(f"{path}: column {missing[0]!r} is missing (columns: {pf.schema_arrow.names})")

@@ -47,32 +47,43 @@ def _png(frame: np.ndarray) -> bytes:
 
 
 class _Stats:
-    """Running min/max/mean/std of one feature; low-dim features also keep their values for quantiles."""
+    """Statistics of one feature, as LeRobot's stats.json holds them (min/max/mean/std/count + quantiles).
+
+    Images (uint8, reported per channel in [0, 1] with shape [3, 1, 1]) keep a 256-bin histogram per
+    channel: exact and ~50x faster than float sums over every pixel. Low-dim features keep their
+    values (small) for exact quantiles.
+    """
 
     def __init__(self, image: bool):
-        self.image, self.n, self.s, self.ss, self.lo, self.hi, self.values = image, 0, 0.0, 0.0, None, None, []
+        self.image, self.hist, self.values = image, None, []
 
     def add(self, x: np.ndarray) -> None:
-        x = x.reshape(-1, x.shape[-1]).astype(np.float64) / (255.0 if self.image else 1.0)
-        self.n += len(x)
-        self.s = self.s + x.sum(0)
-        self.ss = self.ss + (x * x).sum(0)
-        self.lo = x.min(0) if self.lo is None else np.minimum(self.lo, x.min(0))
-        self.hi = x.max(0) if self.hi is None else np.maximum(self.hi, x.max(0))
-        if not self.image:
-            self.values.append(x.astype(np.float32))
+        if self.image:  # x: uint8[T, H, W, C]
+            h = np.stack([np.bincount(x[..., c].ravel(), minlength=256) for c in range(x.shape[-1])])
+            self.hist = h if self.hist is None else self.hist + h
+        else:  # x: [T, D]
+            self.values.append(np.asarray(x, dtype=np.float64).reshape(len(x), -1))
 
     def result(self, frames: int) -> dict:
-        mean = self.s / self.n
-        std = np.sqrt(np.maximum(self.ss / self.n - mean * mean, 0.0))
-        shape = (lambda v: np.asarray(v).reshape(-1, 1, 1)) if self.image else np.asarray  # images: [3, 1, 1]
-        out = {"min": shape(self.lo), "max": shape(self.hi), "mean": shape(mean), "std": shape(std),
-               "count": np.array([frames])}
-        if self.values:
-            allv = np.concatenate(self.values)
+        if self.image:
+            levels = np.arange(256) / 255.0
+            n = self.hist.sum(1)
+            mean = (self.hist * levels).sum(1) / n
+            std = np.sqrt(np.maximum((self.hist * levels**2).sum(1) / n - mean**2, 0.0))
+            cdf = np.cumsum(self.hist, 1) / n[:, None]
+            lo = levels[np.argmax(self.hist > 0, axis=1)]
+            hi = levels[255 - np.argmax(self.hist[:, ::-1] > 0, axis=1)]
+            col = lambda v: np.asarray(v).reshape(-1, 1, 1)  # noqa: E731
+            out = {"min": col(lo), "max": col(hi), "mean": col(mean), "std": col(std)}
             for q in QUANTILES:
-                out[f"q{round(q * 100):02d}"] = np.quantile(allv, q, axis=0)
-        return {k: np.asarray(v).tolist() for k, v in out.items()}
+                out[f"q{round(q * 100):02d}"] = col(levels[np.argmax(cdf >= q, axis=1)])
+        else:
+            v = np.concatenate(self.values)
+            out = {"min": v.min(0), "max": v.max(0), "mean": v.mean(0), "std": v.std(0)}
+            for q in QUANTILES:
+                out[f"q{round(q * 100):02d}"] = np.quantile(v, q, axis=0)
+        out["count"] = np.array([frames])
+        return {k: np.asarray(val).tolist() for k, val in out.items()}
 
 
 def _features(store: EpisodeStore, image_format: str, codec: str, fps: float) -> dict:
