@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from baku.config import ConfigError
     from baku.data.store import DatasetError
-    from baku.train.checkpoint import CheckpointError
+    from baku.errors import CheckpointError
 
     try:
         return int(args.func(args) or 0)

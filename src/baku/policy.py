@@ -37,6 +37,8 @@ class Policy:
     def __init__(self, model: BakuModel, meta: dict, device: str = "cpu", ensemble: str | None = None,
                  ensemble_m: float | None = None, allow_new_instructions: bool = True):
         self.model = model.to(device).eval()
+        if self.model.cfg.train.channels_last:  # the model feeds channels-last images; match the conv weights
+            self.model.to(memory_format=torch.channels_last)
         self.device, self.meta = device, meta
         self.cfg, self.spec = model.cfg, model.spec
         self.step = meta.get("step", 0)

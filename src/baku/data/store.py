@@ -96,6 +96,10 @@ def validate_episode(ep: Episode, spec: dict[str, dict] | None, where: str) -> d
 
     Raises DatasetError naming ``where`` (the episode) and the key on the first problem.
     """
+    try:
+        json.dumps(ep.meta)
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"{where}: key 'meta' is not JSON-serializable ({e}); use plain int/float/str/list/dict")
     if not isinstance(ep.instruction, str) or not ep.instruction.strip():
         raise DatasetError(f"{where}: key 'instruction' is empty; every episode needs an instruction sentence")
     if ep.actions is None:
@@ -192,8 +196,9 @@ class DatasetWriter:
             _atomic_write_json(self.root / "meta.json", self.meta)
         entry = {"id": ep_id, "length": int(len(ep.actions)), "instruction": ep.instruction.strip(),
                  "task": ep.task or ep.instruction.strip(), "meta": ep.meta}
-        self.index["episodes"].append(entry)
-        _atomic_write_json(self.root / "index.json", self.index)
+        index = {**self.index, "episodes": self.index["episodes"] + [entry]}
+        _atomic_write_json(self.root / "index.json", index)
+        self.index = index  # only once committed on disk
         return ep_id
 
     def close(self) -> Path:

@@ -28,8 +28,7 @@ from safetensors import safe_open
 MODEL_FILE, STATE_FILE = "model.safetensors", "train_state.safetensors"
 
 
-class CheckpointError(ValueError):
-    pass
+from baku.errors import CheckpointError  # noqa: E402  (torch-free, for the CLI)
 
 
 def _tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
