@@ -27,6 +27,9 @@ def add_parser(sub) -> None:
     p.add_argument("--seed-offset", type=int, default=0, help="start at evaluation seed 1e9 + OFFSET")
     p.add_argument("--ensemble", choices=["exp", "open_loop", "first"], default=None,
                    help="override the checkpoint's temporal-ensembling mode")
+    p.add_argument("--dataset", default=None, metavar="PATH",
+                   help="goal-conditioned checkpoints (model.prompt=goal|intermediate_goal): the dataset to take "
+                        "goal images from (default: the one recorded in the checkpoint; use this if it moved)")
     p.add_argument("--threads", type=int, default=0, help="torch threads for inference (default: automatic)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--no-progress", action="store_true")
@@ -49,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     policy = Policy.from_checkpoint(ck)
     cfg = EvalConfig(tasks=args.tasks, episodes=args.episodes, workers=args.workers, envs=args.envs,
                      horizon=args.horizon, success=args.success, videos=args.videos, seed_offset=args.seed_offset,
-                     threads=args.threads, out=str(out), progress=not args.no_progress, ensemble=args.ensemble)
+                     threads=args.threads, out=str(out), progress=not args.no_progress, ensemble=args.ensemble,
+                     dataset=args.dataset)
     try:
         results = evaluate_policy(policy, cfg)
     except (SuiteError, RenderBackendError) as e:

@@ -13,6 +13,10 @@ Protocol (documented in docs/metaworld.md):
   the final step of the full horizon (what the reference's eval script reads); both flags
   are recorded per episode whichever rule decides.
 - **Render settings** are taken from the training dataset's metadata and cannot differ.
+- **Goal images** (``model.prompt=goal|intermediate_goal``): at each episode start a
+  ``baku.goals.GoalProvider`` chooses one held-out demonstration of the task, drawn with the
+  episode's evaluation seed (reproducible); every policy call gets each env's goal frame for
+  its own step index. The demonstration's episode id is recorded per episode (``goal_episode``).
 
 Mechanics: env worker processes own envs and renderers (``baku.eval.workers``); this
 process batches the policy over every slot of a worker at once, with per-env temporal
@@ -58,6 +62,9 @@ class EvalConfig:
     progress: bool = True
     ensemble: str | None = None
     """Override the checkpoint's temporal-ensembling mode (exp / open_loop / first)."""
+    dataset: str | None = None
+    """Dataset holding the demonstrations for goal images (goal-conditioned policies; None = the
+    checkpoint's recorded dataset)."""
     extra: dict = field(default_factory=dict)
 
 
@@ -103,6 +110,32 @@ def plan(policy, cfg: EvalConfig) -> dict[str, Any]:
             "instructions": {t: suite.task(t).instruction for t in tasks}}
 
 
+def goal_provider(policy, cfg: EvalConfig, tasks: list[str]):
+    """A GoalProvider for a goal-conditioned policy (None for text prompts); DatasetError, one line,
+    naming the checkpoint and ``--dataset``, if its demonstrations cannot be read."""
+    if policy.cfg.model.prompt == "text":
+        return None
+    from baku.data.store import DatasetError
+    from baku.goals import GoalProvider
+
+    where = (f"checkpoint {policy.meta.get('path')} is conditioned on {policy.cfg.model.prompt} images and takes "
+             "them from its training demonstrations")
+    hint = "pass the dataset with --dataset PATH (EvalConfig.dataset)"
+    try:
+        goals = GoalProvider.from_policy(policy, dataset=cfg.dataset)
+    except DatasetError as e:
+        raise DatasetError(f"{where}: {e}; {hint}") from None
+    missing = [f"images.{c}" for c in goals.cameras if f"images.{c}" not in goals.store.keys]
+    size = goals.store.info.get("image_size")
+    if missing or (size and policy.spec.image_size and int(size) != policy.spec.image_size):
+        raise DatasetError(f"{where}: {goals.store.root} does not fit it ("
+                           f"{'no ' + missing[0] if missing else f'{size}px images'}); {hint}")
+    absent = [t for t in tasks if not goals.by_task.get(t) and not any(e["task"] == t for e in goals.store.episodes)]
+    if absent:
+        raise DatasetError(f"{where}: {goals.store.root} holds no demonstration of {', '.join(absent)}; {hint}")
+    return goals
+
+
 def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     """Run the protocol above; returns the results dict (see ``baku.eval.report``)."""
     import torch
@@ -112,6 +145,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     from baku.eval.workers import LocalWorker, ProcessWorker, WorkerError
 
     p = plan(policy, cfg)
+    goals = goal_provider(policy, cfg, p["tasks"])
     jobs = [(t, k, eval_seed(cfg.seed_offset + k)) for t in p["tasks"] for k in range(cfg.episodes)]
     n_slots = max(1, min(len(jobs), cfg.envs or 10))
     n_workers = max(0, min(cfg.workers, n_slots))
@@ -146,6 +180,9 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
             task, k, seed = queue.pop()
             slot_job[slot] = {"task": task, "k": k, "seed": seed, "t": 0, "any": False, "last": False,
                               "video": videos is not None and k < cfg.videos, "frames": []}
+            if goals is not None:  # the episode's demonstration, drawn from its evaluation seed
+                goals.rng = np.random.default_rng(seed)
+                slot_job[slot]["goal_episode"] = goals.reset(slot, task)
             policy.reset(env_ids=[slot])
             return ("reset", slot, task, seed)
 
@@ -190,6 +227,9 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                              "proprio": np.stack([o["proprio"] for o in act_obs]),
                              "state": np.stack([o["state"] for o in act_obs]),
                              "instruction": [o["instruction"] for o in act_obs]}
+                    if goals is not None:  # [N, V, H, W, 3]: each env's goal at its own step
+                        g = np.stack([goals.goal(s, slot_job[s]["t"]) for s in act_slots])
+                        batch["goal_images"] = {c: g[:, i] for i, c in enumerate(goals.cameras)}
                     actions = policy.act(batch, env_ids=act_slots)
                     for slot, a in zip(act_slots, actions):
                         slot_job[slot]["t"] += 1
@@ -202,13 +242,19 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
         for w in workers:
             w.close()
     wall = time.perf_counter() - t0
-    return _collate(policy, p, cfg, results, wall, env_steps, n_workers, n_slots, t0 - t_start)
+    out = _collate(policy, p, cfg, results, wall, env_steps, n_workers, n_slots, t0 - t_start)
+    if goals is not None:
+        out["goals"] = {"prompt": policy.cfg.model.prompt, "dataset": str(goals.store.root),
+                        "goal_k": goals.k if goals.mode == "intermediate_goal" else None}
+    return out
 
 
 def _finish(j: dict, cfg: EvalConfig, results: dict, videos) -> None:
     success = j["any"] if cfg.success == "any" else j["last"]
     row = {"episode": j["k"], "seed": j["seed"], "success": bool(success), "success_any": bool(j["any"]),
            "success_last": bool(j["last"]), "length": j["t"]}
+    if "goal_episode" in j:
+        row["goal_episode"] = j["goal_episode"]
     if j["video"] and videos is not None and j["frames"]:
         row["video"] = videos.write(j["task"], j["k"], bool(success), j["frames"])
     results[j["task"]].append(row)
