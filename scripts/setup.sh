@@ -7,6 +7,7 @@ cd "$(dirname "$0")/.."
 VENV=${BAKU_VENV:-.venv}
 PY=${PYTHON:-python3}
 EXTRAS=${BAKU_EXTRAS:-metaworld,dev}
+mkdir -p .cache/mesa  # Mesa's shader cache (the Makefile points MESA_SHADER_CACHE_DIR here)
 
 need_apt=()
 for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 ffmpeg; do

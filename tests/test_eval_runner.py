@@ -115,3 +115,34 @@ def test_background_eval_logs_results(mw_checkpoint, tmp_path):
     assert row["eval_step"] == 10 and 0 <= row["eval_success"] <= 1, row
     assert "eval_success/drawer-close-v3" in row
     assert (tmp_path / "evals" / "step_00000010" / "results.json").exists()
+
+
+def test_training_evaluates_in_the_background_and_logs_it(mw_checkpoint, tmp_path):
+    from baku.config import apply_overrides, preset
+    from baku.train.loop import train
+
+    _, data = mw_checkpoint
+    cfg = apply_overrides(preset("tiny"), [
+        "suite=metaworld", f"data.path={data}", "model.image_size=32", "data.use_proprio=false", "train.steps=10",
+        "train.batch_size=8", f"train.out_dir={tmp_path}", "train.run_name=run", "train.progress=false",
+        "train.log_every=5", "data.val_fraction=0", "train.eval_every=5", "train.eval_episodes=1",
+        "train.eval_horizon=3"])
+    run = train(cfg)
+    rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    evals = {r["step"]: r for r in rows if "eval_success" in r}
+    assert 10 in evals, rows  # the final step is always evaluated when due
+    assert all(0 <= r["eval_success"] <= 1 and "eval_success/drawer-close-v3" in r for r in evals.values())
+    assert (run / "evals" / "step_00000010" / "results.json").exists()
+    assert max(r["step"] for r in rows if "loss" in r) == 10
+
+
+def test_eval_during_training_refuses_a_suite_without_simulator(tmp_path):
+    from baku.config import ConfigError, apply_overrides, preset
+    from baku.data.synthetic import make_toy_dataset
+    from baku.train.loop import train
+
+    data = make_toy_dataset(tmp_path / "toy", episodes_per_task=2)
+    cfg = apply_overrides(preset("tiny"), [f"data.path={data}", "train.steps=2", f"train.out_dir={tmp_path}",
+                                           "train.progress=false", "train.eval_every=1"])
+    with pytest.raises(ConfigError, match="eval_every"):
+        train(cfg)

@@ -180,6 +180,16 @@ class TrainConfig:
     """Steps between validation-loss evaluations (0 = only at the end)."""
     val_batches: int = 4
     """Batches per validation evaluation."""
+    eval_every: int = 0
+    """Steps between closed-loop evaluations in the simulator (0 = off; simulated suites only). A checkpoint
+    is written at each; a child process evaluates it while training goes on (about one core); results
+    land in log.jsonl / TensorBoard as eval_success and eval_success/<task>."""
+    eval_tasks: str = ""
+    """Comma-separated tasks for evaluation during training ('' = every trained task)."""
+    eval_episodes: int = 2
+    """Episodes per task for evaluation during training."""
+    eval_horizon: int = 0
+    """Episode horizon for evaluation during training (0 = each task's default)."""
     out_dir: str = "runs"
     """Parent folder of run directories."""
     run_name: str = ""

@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from baku.config import Config, dumps, from_dict  # noqa: F401
+from baku.config import Config, ConfigError, dumps, from_dict  # noqa: F401
 from baku.train import checkpoint as ckpt
 from baku.train.build import build, fingerprint
 from baku.train.loader import BatchStream
@@ -149,6 +149,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
         from tqdm import tqdm
 
         bar = tqdm(total=stop, initial=start, desc="train", unit="step", dynamic_ncols=True, mininterval=1.0)
+    bg = _background_eval(cfg, run_dir, built.store.info.get("suite", "")) if rank == 0 else None
     model.train()
     acc = {"loss": 0.0, "n": 0, "wait": 0.0, "t0": time.perf_counter(), "gn": 0.0}
 
@@ -189,14 +190,27 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
                         (t.val_every and done % t.val_every == 0) or done == stop):
                     row["val_loss"] = _validate(model, built.val_sampler, cfg, device, autocast)
                 logger.log(done, row)
+                if bg is not None and (ev := bg.poll()) is not None:
+                    _log_eval(logger, ev)
                 if bar is not None:
                     bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{row['samples_per_s']:.0f}")
                 acc.update(loss=0.0, n=0, gn=0.0, wait=stream.wait_s, t0=time.perf_counter())
-            if done % t.save_every == 0 and done != stop:
+            eval_due = bg is not None and done % t.eval_every == 0
+            if (done % t.save_every == 0 or eval_due) and done != stop:
                 save(done)
+                if eval_due:
+                    bg.maybe_start(done, ckpt.resolve(run_dir))
         if stop > start:
             save(stop)
+        if bg is not None:  # finish the running evaluation; evaluate the last step if it is due
+            if (ev := bg.poll(wait=True)) is not None:
+                _log_eval(logger, ev)
+            if stop > start and stop % t.eval_every == 0 and bg.maybe_start(stop, ckpt.resolve(run_dir)):
+                print(f"evaluating step {stop} in the simulator ({run_dir / 'evals'})", flush=True)
+                _log_eval(logger, bg.poll(wait=True))
     finally:
+        if bg is not None:
+            bg.close()
         stream.close()
         logger.close()
         if bar is not None:
@@ -204,6 +218,27 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     if world > 1:
         dist.barrier()
     return run_dir
+
+
+def _background_eval(cfg: Config, run_dir: Path, data_suite: str):
+    """The evaluator for ``train.eval_every`` (None when off); refuses suites it cannot simulate."""
+    t = cfg.train
+    if t.eval_every <= 0:
+        return None
+    from baku.eval.background import BackgroundEval
+    from baku.eval.runner import SIMULATED
+
+    suite = data_suite if cfg.suite in ("custom", "") else cfg.suite
+    if suite not in SIMULATED:
+        raise ConfigError(f"train.eval_every={t.eval_every}: suite {suite!r} has no simulator here; "
+                          f"evaluation during training runs for {', '.join(SIMULATED)} (set train.eval_every=0)")
+    return BackgroundEval(run_dir, t.eval_every, t.eval_tasks, t.eval_episodes, horizon=t.eval_horizon)
+
+
+def _log_eval(logger: RunLogger, row: dict) -> None:
+    if "eval_error" in row:
+        print(f"warning: evaluation of step {row['eval_step']} failed: {row['eval_error']}", flush=True)
+    logger.log(row["eval_step"], row)
 
 
 def _loss(net, batch):
