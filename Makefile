@@ -14,4 +14,4 @@ demo: setup
 
 # The whole test suite, one torch thread per process (2-core machines oversubscribe easily).
 test: setup
-	OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -q -p no:cacheprovider
+	OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -p no:cacheprovider
