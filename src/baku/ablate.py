@@ -67,27 +67,52 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print) -> 
 
     out.mkdir(parents=True, exist_ok=True)
     col = SUITE_COLUMN.get(base.suite)
+    table = out / f"ablation_{group}.json"
+    prev = json.loads(table.read_text()) if table.exists() else {}
     results = {"group": group, "suite": base.suite, "steps": base.train.steps, "dataset": base.data.path,
                "rows": []}
     for i, row in enumerate(rows(group)):
         cfg = copy.deepcopy(base)  # a fresh copy per row
         apply_overrides(cfg, [*row.overrides, f"train.out_dir={out}", f"train.run_name={group}-{i}"])
         log(f"[ablate {group}] row {i + 1}/{len(rows(group))}: {row.label} {row.overrides or '(base)'}")
+        run_dir = out / f"{group}-{i}"
+        done = _trained_steps(run_dir)
         t0 = time.time()
-        run_dir = train(cfg)
-        train_s = time.time() - t0
+        if done < cfg.train.steps:  # a re-run of the same command resumes: finished rows are kept
+            train(cfg, resume=str(run_dir) if done else None)
+        else:
+            log(f"[ablate {group}] {run_dir} already trained to step {done}; reusing it")
+        train_s = time.time() - t0 if done < cfg.train.steps else _previous(prev, i, "train_s", 0.0)
         entry = {"label": row.label, "overrides": row.overrides, "run": str(run_dir), "train_s": round(train_s, 1),
                  "paper": row.paper[col] if col is not None else None}
         if eval_kw is not None:
             from baku.eval.runner import evaluate_checkpoint
 
-            res = evaluate_checkpoint(run_dir, out=out / f"{group}-{i}-eval", **eval_kw)
+            ev_dir = out / f"{group}-{i}-eval"
+            if done >= cfg.train.steps and (ev_dir / "results.json").exists():
+                res = json.loads((ev_dir / "results.json").read_text())
+            else:
+                res = evaluate_checkpoint(run_dir, out=ev_dir, **eval_kw)
             entry.update({"success": res["mean"]["rate"], "ci95": res["mean"]["ci95"],
                           "episodes": res["mean"]["episodes"]})
         results["rows"].append(entry)
         (out / f"ablation_{group}.json").write_text(json.dumps(results, indent=2))
     (out / f"ablation_{group}.md").write_text(markdown(results))
     return results
+
+
+def _trained_steps(run_dir: Path) -> int:
+    if not (run_dir / "checkpoints" / "latest").exists():
+        return 0
+    from baku.train.checkpoint import read_meta
+
+    return int(read_meta(run_dir)["step"])
+
+
+def _previous(prev: dict, i: int, key: str, default):
+    """A value from the row's entry in an earlier run's table (for rows that are reused)."""
+    rows_ = prev.get("rows", [])
+    return rows_[i].get(key, default) if i < len(rows_) else default
 
 
 def markdown(results: dict) -> str:
