@@ -42,12 +42,20 @@ class GoalProvider:
         return cls(store, policy.model.cameras, policy.cfg.model.prompt, policy.cfg.data.goal_k,
                    ds.get("val_episode_ids") or None, seed)
 
-    def reset(self, env_id: int, task: str) -> int:
-        """Choose this episode's demonstration for ``task``; returns its episode id."""
-        ids = self.by_task.get(task) or [e["id"] for e in self.store.episodes if e["task"] == task]
+    def has_task(self, task: str) -> bool:
+        return bool(self._ids(task))
+
+    def _ids(self, task: str) -> list[int]:
+        return self.by_task.get(task) or [e["id"] for e in self.store.episodes if e["task"] == task]
+
+    def reset(self, env_id: int, task: str, seed: int | None = None) -> int:
+        """Choose this episode's demonstration for ``task`` (drawn from ``seed`` when given, so an
+        evaluation episode gets the same goal whatever ran before it); returns its episode id."""
+        ids = self._ids(task)
         if not ids:
             raise DatasetError(f"no demonstration of task {task!r} in {self.store.root} to take goal images from")
-        ep = int(ids[self.rng.integers(0, len(ids))])
+        rng = self.rng if seed is None else np.random.default_rng(seed)
+        ep = int(ids[rng.integers(0, len(ids))])
         L = int(self.store.episodes[ep]["length"])
         rows = np.array([L - 1]) if self.mode == "goal" else None
         frames = None

@@ -130,7 +130,7 @@ def goal_provider(policy, cfg: EvalConfig, tasks: list[str]):
     if missing or (size and policy.spec.image_size and int(size) != policy.spec.image_size):
         raise DatasetError(f"{where}: {goals.store.root} does not fit it ("
                            f"{'no ' + missing[0] if missing else f'{size}px images'}); {hint}")
-    absent = [t for t in tasks if not goals.by_task.get(t) and not any(e["task"] == t for e in goals.store.episodes)]
+    absent = [t for t in tasks if not goals.has_task(t)]
     if absent:
         raise DatasetError(f"{where}: {goals.store.root} holds no demonstration of {', '.join(absent)}; {hint}")
     return goals
@@ -181,8 +181,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
             slot_job[slot] = {"task": task, "k": k, "seed": seed, "t": 0, "any": False, "last": False,
                               "video": videos is not None and k < cfg.videos, "frames": []}
             if goals is not None:  # the episode's demonstration, drawn from its evaluation seed
-                goals.rng = np.random.default_rng(seed)
-                slot_job[slot]["goal_episode"] = goals.reset(slot, task)
+                slot_job[slot]["goal_episode"] = goals.reset(slot, task, seed=seed)
             policy.reset(env_ids=[slot])
             return ("reset", slot, task, seed)
 
