@@ -1,11 +1,10 @@
 """Inference latency of every action head inside the paper-sized Meta-World BAKU model (batch 1, CPU).
 
-Commands (as run for the committed results; the 2-core machine was shared with other jobs,
-load average 3-9, so read the medians as upper bounds; with 2 threads, contention makes
-the numbers several times worse than with 1):
+Commands (as run for the committed results, 2026-12-14, nothing else running; on a busy
+2-core machine the medians are several times worse, and worse with 2 threads than with 1):
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/head_latency.py --threads 2 --reps 20
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/head_latency.py --threads 1 --reps 20
-Machine: 2 vCPU AMD EPYC (shared), no GPU, torch 2.13.0+cpu.
+Machine: 2 vCPU Intel Xeon (Sapphire Rapids class), no GPU, torch 2.13.0+cpu.
 
 Model: ``preset("metaworld")`` (1 camera 84x84, no proprio, chunk 10, 4-d actions, GPT trunk
 8 layers x 256, FiLM ResNet-18 encoder) with ``model.head=<head>``, randomly initialized
@@ -88,8 +87,8 @@ def main() -> None:
                   f"head {head['median_ms']:7.2f} ms   head params {rows[-1]['head_params']:>9,}", flush=True)
     header = {"command": f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '')} .venv/bin/python "
                          f"benchmarks/head_latency.py --threads {args.threads} --reps {args.reps}",
-              "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs, shared with "
-                         "other jobs while measured", "torch": torch.__version__, "threads": args.threads,
+              "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs (load "
+                         f"average at start: {os.getloadavg()[0]:.1f}; above ~1 other jobs were running)", "torch": torch.__version__, "threads": args.threads,
               "load_average_at_start": os.getloadavg(), "batch": 1, "budget_ms": BUDGET_MS,
               "model": "preset metaworld: 1 camera 84x84, chunk 10, action_dim 4, GPT 8x256, fp32"}
     print(f"\n| head | model median ms | p90 ms | min ms | head only median ms | p90 within {BUDGET_MS:.0f} ms |")

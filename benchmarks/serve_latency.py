@@ -123,14 +123,14 @@ def main() -> int:
 
     requests = 15 if args.quick else args.requests
     info = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": machine(),
-            "note": "shared machine: other engineers' jobs were running; numbers are upper bounds",
+            "note": "load_average_at_start above ~1 means other jobs shared the CPU: numbers are then upper bounds",
             "server_threads": args.threads, "precision": args.precision, "max_batch": args.max_batch,
             "hz": args.hz, "requests_per_client": requests,
             "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
     print(f"# {info['command']}\n# {info['machine']['cpu']}, {info['machine']['cores']} cores, torch "
           f"{info['machine']['torch']}, server threads {args.threads}, {args.precision}, max batch "
           f"{args.max_batch}; load average at start "
-          f"{info['machine']['load_average_at_start'][0]:.1f} (shared machine)")
+          f"{info['machine']['load_average_at_start'][0]:.1f}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.models.split(","):
