@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     from baku.eval.runner import EvalConfig, evaluate_policy
     from baku.policy import Policy
     from baku.suites.collect import CollectConfig, collect
-    from baku.train.checkpoint import read_meta
+    from baku.train.checkpoint import trained_steps
     from baku.train.loop import train
 
     v = VARIANTS[a.variant]
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         over += ["data.obs=state"]
     cfg = apply_overrides(preset("metaworld"), over + list(a.overrides))
     run_dir = work / "runs" / run_name
-    done = read_meta(run_dir)["step"] if (run_dir / "checkpoints" / "latest").exists() else 0
+    done = trained_steps(run_dir)
     t0 = time.perf_counter()
     if done < steps:
         train(cfg, resume=str(run_dir) if done else None)

@@ -63,6 +63,7 @@ def rows(group: str) -> list[Row]:
 
 def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print) -> dict:
     """Train + evaluate every row of ``group`` from ``base``; writes ``out/ablation_<group>.{json,md}``."""
+    from baku.train.checkpoint import trained_steps
     from baku.train.loop import train
 
     out.mkdir(parents=True, exist_ok=True)
@@ -76,7 +77,7 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print) -> 
         apply_overrides(cfg, [*row.overrides, f"train.out_dir={out}", f"train.run_name={group}-{i}"])
         log(f"[ablate {group}] row {i + 1}/{len(rows(group))}: {row.label} {row.overrides or '(base)'}")
         run_dir = out / f"{group}-{i}"
-        done = _trained_steps(run_dir)
+        done = trained_steps(run_dir)
         t0 = time.time()
         if done < cfg.train.steps:  # a re-run of the same command resumes: finished rows are kept
             train(cfg, resume=str(run_dir) if done else None)
@@ -99,14 +100,6 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print) -> 
         (out / f"ablation_{group}.json").write_text(json.dumps(results, indent=2))
     (out / f"ablation_{group}.md").write_text(markdown(results))
     return results
-
-
-def _trained_steps(run_dir: Path) -> int:
-    if not (run_dir / "checkpoints" / "latest").exists():
-        return 0
-    from baku.train.checkpoint import read_meta
-
-    return int(read_meta(run_dir)["step"])
 
 
 def _previous(prev: dict, i: int, key: str, default):

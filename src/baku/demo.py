@@ -66,21 +66,13 @@ def train_config(dc: DemoConfig, data: Path, out: Path):
     return apply_overrides(cfg, overrides)
 
 
-def _trained_steps(run_dir: Path) -> int:
-    latest = run_dir / "checkpoints" / "latest"
-    if not latest.exists():
-        return 0
-    from baku.train.checkpoint import read_meta
-
-    return int(read_meta(run_dir)["step"])
-
-
 def run_demo(dc: DemoConfig) -> dict:
     """Run every stage; returns the summary (also written to ``<out>/report/summary.json``)."""
     from baku.eval.report import training_curve, write_report
     from baku.eval.runner import EvalConfig, evaluate_policy
     from baku.policy import Policy
     from baku.suites.collect import CollectConfig, collect
+    from baku.train.checkpoint import trained_steps
     from baku.train.loop import train
 
     out = Path(dc.out).absolute()
@@ -93,7 +85,7 @@ def run_demo(dc: DemoConfig) -> dict:
     collected = _stage("collect demonstrations", timings, lambda: collect(ccfg, progress=dc.progress))
 
     cfg = train_config(dc, data, out)
-    done = _trained_steps(run_dir)
+    done = trained_steps(run_dir)
     if done >= dc.steps:
         print(f"== train: {run_dir} already has step {done}; skipping")
         timings["train"] = 0.0
@@ -112,7 +104,7 @@ def run_demo(dc: DemoConfig) -> dict:
     curve = training_curve(run_dir / "log.jsonl", report / "training_curve.png")
     wall = time.perf_counter() - t_all
     summary = {"report": str(report), "run": str(run_dir), "dataset": str(data), "tasks": results["tasks"] and
-               list(results["tasks"]), "demos_per_task": dc.demos, "train_steps": _trained_steps(run_dir),
+               list(results["tasks"]), "demos_per_task": dc.demos, "train_steps": trained_steps(run_dir),
                "batch_size": dc.batch_size, "mean_success": results["mean"]["rate"],
                "mean_ci95": results["mean"]["ci95"],
                "per_task": {t: r["rate"] for t, r in results["tasks"].items()}, "timings_s": timings,

@@ -57,16 +57,14 @@ class GoalProvider:
         rng = self.rng if seed is None else np.random.default_rng(seed)
         ep = int(ids[rng.integers(0, len(ids))])
         L = int(self.store.episodes[ep]["length"])
-        rows = np.array([L - 1]) if self.mode == "goal" else None
-        frames = None
-        if rows is not None:  # one frame for the whole episode
-            frames = np.stack([self.store.read(ep, f"images.{c}", L - 1, L)[0] for c in self.cameras])
+        # One read per episode: the goal frame (goal) or the whole demonstration (intermediate_goal),
+        # so the policy step never touches the disk.
+        lo = L - 1 if self.mode == "goal" else 0
+        frames = np.stack([self.store.read(ep, f"images.{c}", lo, L) for c in self.cameras], 1)  # [n, V, H, W, 3]
         self.chosen[env_id] = (ep, frames)
         return ep
 
     def goal(self, env_id: int, t: int) -> np.ndarray:
-        ep, frames = self.chosen[env_id]
-        if frames is not None:
-            return frames
-        row = min(t + self.k, int(self.store.episodes[ep]["length"]) - 1)
-        return np.stack([self.store.read(ep, f"images.{c}", row, row + 1)[0] for c in self.cameras])
+        """uint8[V, H, W, 3]: the goal frame for step ``t`` of this env's episode."""
+        _, frames = self.chosen[env_id]
+        return frames[0] if self.mode == "goal" else frames[min(t + self.k, len(frames) - 1)]

@@ -89,6 +89,13 @@ def resolve(path: str | os.PathLike) -> Path:
     raise CheckpointError(f"{p}: not a baku checkpoint or run folder (no {MODEL_FILE}, no checkpoints/latest)")
 
 
+def trained_steps(run_dir: str | os.PathLike) -> int:
+    """The step of a run directory's latest checkpoint (0 when it has none yet)."""
+    if not (Path(run_dir) / "checkpoints" / "latest").exists():
+        return 0
+    return int(read_meta(run_dir)["step"])
+
+
 def read_meta(path) -> dict:
     """config / spec / stats / step of a checkpoint, without loading weights."""
     ck = resolve(path)
