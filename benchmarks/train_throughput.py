@@ -30,6 +30,7 @@ from baku.config import apply_overrides, preset
 from baku.data import DatasetWriter, Episode
 from baku.train.build import build
 from baku.train.loader import BatchStream
+from baku.train.memory import retain_freed_memory
 
 CONFIGS = {
     "metaworld": dict(preset="metaworld", cams=1, size=84, proprio=0, action=4),
@@ -100,6 +101,10 @@ def flops_per_sample(model, batch) -> float:
 
 def run(args) -> dict:
     torch.set_num_threads(args.threads)
+    # All variants run as `baku train` does (train.retain_memory=true): the comparison is of compute
+    # paths, and the reference-equivalent path gains from it too (--release-memory: glibc default).
+    if not args.release_memory:
+        retain_freed_memory()
     peaks = {"fp32": peak_gflops(torch.float32), "bf16": peak_gflops(torch.bfloat16)}
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": args.threads,
                            "cores": os.cpu_count(), "torch": torch.__version__,
@@ -144,6 +149,8 @@ def main():
     ap.add_argument("--steps", type=int, default=12, help="timed steps per variant per round")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--release-memory", action="store_true",
+                    help="leave glibc's default (return freed blocks to the OS), as train.retain_memory=false")
     ap.add_argument("--out", default="benchmarks/results/train_throughput.json")
     args = ap.parse_args()
     res = run(args)

@@ -170,6 +170,8 @@ class TrainConfig:
     """'auto' (cuda if present), 'cpu', 'cuda'."""
     threads: int = 0
     """Torch compute threads (0 = all cores minus data workers)."""
+    retain_memory: bool = True
+    """CPU: keep freed memory in the process (glibc mallopt) so steps do not re-fault ~1 GB of pages."""
     log_every: int = 50
     """Steps between log lines (JSONL + TensorBoard)."""
     save_every: int = 5000

@@ -105,14 +105,21 @@ class BakuModel(nn.Module):
         B, T, V = images.shape[:3]
         # uint8 NHWC -> float NCHW with channels-last strides: the permute is free.
         x = images.permute(0, 1, 2, 5, 3, 4).float().div_(255.0)
+        if len(self.encoders) == 1:
+            # One shared encoder: all views in one batch (GroupNorm is per image, so this is exact,
+            # and one large call runs faster than V smaller ones).
+            xv = rearrange(x, "b t v c h w -> (b t v) c h w")
+            if self.cfg.train.channels_last:
+                xv = xv.contiguous(memory_format=torch.channels_last)
+            cv = None if cond is None else cond.repeat_interleave(T * V, dim=0)
+            return rearrange(self.encoders[0](xv, cv), "(b t v) r -> b t v r", b=B, t=T)
         views = []
         for v in range(V):
-            enc = self.encoders[v if len(self.encoders) > 1 else 0]
             xv = rearrange(x[:, :, v], "b t c h w -> (b t) c h w")
             if self.cfg.train.channels_last:
                 xv = xv.contiguous(memory_format=torch.channels_last)
             cv = None if cond is None else cond.repeat_interleave(T, dim=0)
-            views.append(rearrange(enc(xv, cv), "(b t) r -> b t r", b=B))
+            views.append(rearrange(self.encoders[v](xv, cv), "(b t) r -> b t r", b=B))
         return torch.stack(views, dim=2)
 
     def features(self, images: torch.Tensor | None, lowdim: torch.Tensor | None, lang: torch.Tensor | None,

@@ -13,9 +13,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from baku.models.group_norm import GroupNorm
+
 
 def _gn(c: int) -> nn.GroupNorm:
-    return nn.GroupNorm(8, c)
+    return GroupNorm(8, c)
 
 
 class BasicBlock(nn.Module):
@@ -62,7 +64,9 @@ class FiLMResNet(nn.Module):
 
     def __init__(self, cond_dim: int = 512, out_dim: int = 512, film: bool = True):
         super().__init__()
-        self.stem = nn.Sequential(nn.Conv2d(3, 64, 7, 2, 3, bias=False), _gn(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1))
+        # ReLU after the max-pool, not before: max commutes with the monotone ReLU, so the output and
+        # gradients are the reference's, and ReLU touches a 4x smaller map.
+        self.stem = nn.Sequential(nn.Conv2d(3, 64, 7, 2, 3, bias=False), _gn(64), nn.MaxPool2d(3, 2, 1), nn.ReLU())
         self.blocks = nn.ModuleList([BasicBlock(64, 64), BasicBlock(64, 64), BasicBlock(64, 128, 2),
                                      BasicBlock(128, 128)])
         self.film = nn.ModuleList([nn.Linear(cond_dim, 2 * c) for c in self.widths]) if film else None
@@ -78,5 +82,5 @@ class FiLMResNet(nn.Module):
             x = block(x)
             if self.film is not None and cond is not None:
                 beta, gamma = self.film[i](cond).chunk(2, dim=-1)  # [N, C] each; order as in the reference
-                x = (1 + gamma[:, :, None, None]) * x + beta[:, :, None, None]
+                x = torch.addcmul(beta[:, :, None, None], x, 1 + gamma[:, :, None, None])
         return self.proj(self.pool(x))

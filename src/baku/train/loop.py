@@ -25,6 +25,7 @@ from baku.config import Config, ConfigError, dumps, from_dict  # noqa: F401
 from baku.train import checkpoint as ckpt
 from baku.train.build import build, fingerprint
 from baku.train.loader import BatchStream
+from baku.train.memory import retain_freed_memory
 from baku.train.logger import RunLogger
 
 
@@ -102,6 +103,8 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     t = cfg.train
     threads = t.threads or max(1, (os.cpu_count() or 2) // world - cfg.data.num_workers)
     torch.set_num_threads(threads)
+    if t.retain_memory and device.type == "cpu":
+        retain_freed_memory()
     torch.manual_seed(t.seed)
     built = build(cfg)
     model = built.model.to(device)
