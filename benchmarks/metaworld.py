@@ -8,8 +8,9 @@ Variants (``--variant``):
   batch 64, ``--steps`` (the paper: 600k; a GPU job), 10 evaluation episodes per task.
 - ``cpu-state``: every paper task, 35 demos, **state** observations (the 39-d Meta-World
   state instead of pixels; no rendering), ``--steps`` (default 20k).
-- ``cpu-pixels``: pixels on a subset (default: the 5 ``easy`` tasks), ``--steps`` sized for
-  about 2 hours on 2 cores (default 12k).
+- ``cpu-pixels``: pixels on a subset (default: MT10), ``--steps`` sized for a CPU budget
+  (default 15k: measured 73 min of training + 3 min of evaluation with ``--workers 2`` on our
+  2-core machine, 0.71 mean success).
 
 Prints per-task and mean success with 95% Wilson intervals and the training time, and
 writes everything to ``--out``/<variant>.json. Datasets are collected once under
@@ -36,7 +37,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 VARIANTS = {
     "paper": {"tasks": "paper", "obs": "pixels", "steps": 600_000},
     "cpu-state": {"tasks": "paper", "obs": "state", "steps": 20_000},
-    "cpu-pixels": {"tasks": "easy", "obs": "pixels", "steps": 12_000},
+    "cpu-pixels": {"tasks": "mt10", "obs": "pixels", "steps": 15_000},
 }
 
 

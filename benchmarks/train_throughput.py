@@ -56,14 +56,18 @@ def make_data(root: Path, c: dict, episodes: int = 24, T: int = 120) -> Path:
     return path
 
 
-def peak_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
+def peak_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 10, trials: int = 5) -> float:
+    """Best of ``trials`` timings of ``reps`` square matmuls: a peak, so a disturbed trial must not count."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     for _ in range(2):
         a @ b
-    t = time.perf_counter()
-    for _ in range(reps):
-        a @ b
-    return 2 * n ** 3 * reps / (time.perf_counter() - t) / 1e9
+    best = 0.0
+    for _ in range(trials):
+        t = time.perf_counter()
+        for _ in range(reps):
+            a @ b
+        best = max(best, 2 * n ** 3 * reps / (time.perf_counter() - t) / 1e9)
+    return best
 
 
 def setup(data: Path, c: dict, precision: str, channels_last: bool):

@@ -2,9 +2,10 @@
 
 Same module, parameters and forward as ``nn.GroupNorm``. Only the backward differs, and only
 where it measured faster: CPU, bf16, channels-last, large feature maps (the ResNet stem and
-layer1). There torch's ``native_group_norm_backward`` walks channels-last memory slowly (on our
-2-core Xeon: 46 ms for a [64, 64, 64, 64] map, 10 ms for [64, 64, 32, 32]); the same gradient
-from a few dense whole-tensor ops took 60% and 45% of that (``benchmarks/train_throughput.py``).
+layer1). There torch's ``native_group_norm_backward`` walks channels-last memory slowly; the
+same gradient from a few dense whole-tensor ops measured, forward + backward on our 2-core Xeon
+(glibc set to retain memory, see ``baku.train.memory``): [128, 64, 64, 64] 117 -> 81 ms,
+[128, 64, 32, 32] 31 -> 16 ms, but [128, 128, 16, 16] 4.7 -> 12.6 ms, hence ``MIN_HW``.
 Everywhere else it is ``F.group_norm`` unchanged.
 
 The gradient is the standard one: with x_hat = (x - mu) * rstd per (sample, group),

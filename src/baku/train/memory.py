@@ -3,8 +3,9 @@
 A training step allocates and frees about 1 GB of activations (LIBERO config, batch 64). glibc
 serves every block over 32 MiB (and, by its dynamic threshold, many smaller ones) with a fresh
 ``mmap`` and unmaps it on free, so each step faults every page in again: on our 2-core Xeon
-~220,000 minor page faults per step, and the encoder's forward+backward took ~1.1 s instead of
-~0.6 s (``benchmarks/train_throughput.py`` measures the whole step). Telling glibc to serve large
+~200,000-230,000 minor page faults per step, and the encoder's bf16 forward+backward (LIBERO
+shapes, 128 images) took 1.0-1.3 s instead of 0.62-0.70 s with the setting below (0 faults).
+``benchmarks/train_throughput.py`` measures whole steps (``--release-memory`` turns it off). Telling glibc to serve large
 blocks from the heap and never trim it makes step 2 onwards fault-free. The cost: the process
 keeps its peak heap (it would reach that peak every step anyway).
 
