@@ -245,11 +245,16 @@ def test_batcher_one_bad_request_does_not_fail_its_batch(checkpoint):
         slots = [bp.open() for _ in range(4)]
         assert bp.open() is None  # full
         sess = [Session(pol.describe(), s) for s in slots]
-        with bp._compute:  # hold the worker so all four requests queue up and form one batch
-            futs = [bp.submit(s.slot, s.decode(P.unpack(P.pack(P.encode_obs(obs(30 + i))))), True)
-                    for i, s in enumerate(sess)]
+        reqs = [s.decode(P.unpack(P.pack(P.encode_obs(obs(30 + i))))) for i, s in enumerate(sess)]
+        with bp._compute:  # hold the worker: it takes the first request, then blocks on the lock ...
+            futs = [bp.submit(sess[0].slot, reqs[0], True)]
+            deadline = time.monotonic() + 10
+            while bp._queue and time.monotonic() < deadline:
+                time.sleep(0.005)
+            # ... so these three queue up together and form one batch, however the threads are scheduled.
+            futs += [bp.submit(s.slot, r, True) for s, r in zip(sess[1:], reqs[1:])]
         alone = [f.result(30) for f in futs]
-        assert max(r[3] for r in alone) >= 3  # the worker takes one, the rest queue behind the lock together
+        assert [r[3] for r in alone] == [1, 3, 3, 3]
         bad = sess[2].decode(P.unpack(P.pack(P.encode_obs(obs(40, instruction="fly away")))))
         with bp._compute:
             futs = [bp.submit(s.slot, bad if i == 2 else s.decode(P.unpack(P.pack(P.encode_obs(obs(30 + i))))))
