@@ -88,7 +88,8 @@ def main() -> None:
     header = {"command": f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '')} .venv/bin/python "
                          f"benchmarks/head_latency.py --threads {args.threads} --reps {args.reps}",
               "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs (load "
-                         f"average at start: {os.getloadavg()[0]:.1f}; above ~1 other jobs were running)", "torch": torch.__version__, "threads": args.threads,
+                         f"average at start: {os.getloadavg()[0]:.1f}; above ~1 other jobs were running)",
+              "torch": torch.__version__, "threads": args.threads,
               "load_average_at_start": os.getloadavg(), "batch": 1, "budget_ms": BUDGET_MS,
               "model": "preset metaworld: 1 camera 84x84, chunk 10, action_dim 4, GPT 8x256, fp32"}
     print(f"\n| head | model median ms | p90 ms | min ms | head only median ms | p90 within {BUDGET_MS:.0f} ms |")

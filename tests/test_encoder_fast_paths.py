@@ -30,10 +30,9 @@ def test_fast_groupnorm_matches_torch_in_bf16():
     g = _cl(torch.randn(n, c, h, w).bfloat16())
     wt, bs = torch.rand(c) + 0.5, torch.randn(c)
     mod = GroupNorm(8, c)
-    with torch.no_grad():
-        mod.weight.copy_(wt), mod.bias.copy_(bs)
     assert fast_backward_applies(x)
-    fast = _grads(lambda x_, w_, b_: GroupNorm.forward(_with(mod, w_, b_), x_), x, wt, bs, g)
+    fast = _grads(lambda x_, w_, b_: torch.func.functional_call(mod, {"weight": w_, "bias": b_}, (x_,)),
+                  x, wt, bs, g)
     # The exact gradient, in fp32 from the same bf16 inputs.
     ref = _grads(lambda x_, w_, b_: F.group_norm(x_.float(), 8, w_, b_), x, wt, bs, g.float())
     assert fast[1].is_contiguous(memory_format=torch.channels_last)
@@ -41,14 +40,6 @@ def test_fast_groupnorm_matches_torch_in_bf16():
     for got, want, tol in zip(fast, ref, (1e-2, 1e-2, 2e-2, 1e-2)):
         rel = (got.float() - want.float()).norm() / want.float().norm()
         assert rel < tol, (rel, tol)
-
-
-def _with(mod, w, b):
-    """The module with its parameters replaced by leaf tensors we take gradients of."""
-    m = GroupNorm(mod.num_groups, mod.num_channels, mod.eps)
-    del m.weight, m.bias
-    m.weight, m.bias = w, b
-    return m
 
 
 def test_fast_path_only_where_it_measured_faster():

@@ -102,25 +102,23 @@ class BakuModel(nn.Module):
     def encode_images(self, images: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
         """uint8 [B, T, V, H, W, 3] (+ condition [B, R]) -> [B, T, V, R]. Scaled to [0, 1] here, for
         observations and goal images alike (the reference feeds goal images 0-255 at evaluation)."""
-        B, T, V = images.shape[:3]
+        B, T = images.shape[:2]
         # uint8 NHWC -> float NCHW with channels-last strides: the permute is free.
         x = images.permute(0, 1, 2, 5, 3, 4).float().div_(255.0)
-        if len(self.encoders) == 1:
-            # One shared encoder: all views in one batch (GroupNorm is per image, so this is exact,
-            # and one large call runs faster than V smaller ones).
-            xv = rearrange(x, "b t v c h w -> (b t v) c h w")
+        # A shared encoder takes all views in one batch (GroupNorm is per image, so this is exact, and
+        # one large call runs faster than V smaller ones); separate encoders take one view each.
+        groups = ([(self.encoders[0], slice(None))] if len(self.encoders) == 1 else
+                  [(enc, slice(v, v + 1)) for v, enc in enumerate(self.encoders)])
+        feats = []
+        for enc, views in groups:
+            xv = x[:, :, views]
+            nv = xv.shape[2]
+            xv = rearrange(xv, "b t v c h w -> (b t v) c h w")
             if self.cfg.train.channels_last:
                 xv = xv.contiguous(memory_format=torch.channels_last)
-            cv = None if cond is None else cond.repeat_interleave(T * V, dim=0)
-            return rearrange(self.encoders[0](xv, cv), "(b t v) r -> b t v r", b=B, t=T)
-        views = []
-        for v in range(V):
-            xv = rearrange(x[:, :, v], "b t c h w -> (b t) c h w")
-            if self.cfg.train.channels_last:
-                xv = xv.contiguous(memory_format=torch.channels_last)
-            cv = None if cond is None else cond.repeat_interleave(T, dim=0)
-            views.append(rearrange(self.encoders[v](xv, cv), "(b t) r -> b t r", b=B))
-        return torch.stack(views, dim=2)
+            cv = None if cond is None else cond.repeat_interleave(T * nv, dim=0)
+            feats.append(rearrange(enc(xv, cv), "(b t v) r -> b t v r", b=B, t=T))
+        return feats[0] if len(feats) == 1 else torch.cat(feats, dim=2)
 
     def features(self, images: torch.Tensor | None, lowdim: torch.Tensor | None, lang: torch.Tensor | None,
                  goal_images: torch.Tensor | None = None) -> torch.Tensor:

@@ -25,8 +25,8 @@ from baku.config import Config, ConfigError, dumps, from_dict  # noqa: F401
 from baku.train import checkpoint as ckpt
 from baku.train.build import build, fingerprint
 from baku.train.loader import BatchStream
-from baku.train.memory import retain_freed_memory
 from baku.train.logger import RunLogger
+from baku.train.memory import retain_freed_memory
 
 
 def _dist_setup(device_pref: str) -> tuple[int, int, torch.device]:

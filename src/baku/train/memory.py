@@ -5,9 +5,9 @@ serves every block over 32 MiB (and, by its dynamic threshold, many smaller ones
 ``mmap`` and unmaps it on free, so each step faults every page in again: on our 2-core Xeon
 ~200,000-230,000 minor page faults per step, and the encoder's bf16 forward+backward (LIBERO
 shapes, 128 images) took 1.0-1.3 s instead of 0.62-0.70 s with the setting below (0 faults).
-``benchmarks/train_throughput.py`` measures whole steps (``--release-memory`` turns it off). Telling glibc to serve large
-blocks from the heap and never trim it makes step 2 onwards fault-free. The cost: the process
-keeps its peak heap (it would reach that peak every step anyway).
+Telling glibc to serve large blocks from the heap and never trim it makes step 2 onwards
+fault-free. The cost: the process keeps its peak heap (it would reach that peak every step
+anyway). ``benchmarks/train_throughput.py`` measures whole steps (``--release-memory``: without).
 
 CPU only: CUDA memory has its own caching allocator. A no-op where libc is not glibc.
 """
@@ -20,7 +20,7 @@ import platform
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
-# glibc's defaults, to switch back (benchmarks run the reference-equivalent path without it).
+# glibc's defaults, for switching back.
 _DEFAULT_MMAP_MAX = 65536
 _DEFAULT_TRIM_THRESHOLD = 128 * 1024
 
