@@ -26,20 +26,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from baku import kernels
 from baku.config import apply_overrides, preset
 from baku.data import DatasetWriter, Episode
 from baku.train.build import build
 from baku.train.loader import BatchStream
+from baku.train.loop import make_optimizer
 from baku.train.memory import retain_freed_memory
 
 CONFIGS = {
     "metaworld": dict(preset="metaworld", cams=1, size=84, proprio=0, action=4),
     "libero": dict(preset="libero", cams=2, size=128, proprio=9, action=7),
 }
-VARIANTS = {  # name: (precision, channels_last)
-    "reference-equivalent fp32": ("fp32", False),
-    "fp32 + channels_last": ("fp32", True),
-    "bf16 + channels_last": ("bf16", True),
+VARIANTS = {  # name: (precision, channels_last, fused kernels)
+    "reference-equivalent fp32": ("fp32", False, False),
+    "fp32 + channels_last": ("fp32", True, False),
+    "bf16 + channels_last, PyTorch layers": ("bf16", True, False),
+    "bf16 + channels_last + fused kernels": ("bf16", True, True),
 }
 
 
@@ -70,15 +73,18 @@ def peak_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 10, trials: int =
     return best
 
 
-def setup(data: Path, c: dict, precision: str, channels_last: bool):
+def setup(data: Path, c: dict, precision: str, channels_last: bool, fused: bool):
     cfg = apply_overrides(preset(c["preset"]), [f"data.path={data}", f"train.precision={precision}",
-                                                 f"train.channels_last={channels_last}", "data.val_fraction=0"])
+                                                 f"train.channels_last={channels_last}", "data.val_fraction=0",
+                                                 f"train.fused_kernels={fused}"])
     torch.manual_seed(0)
     built = build(cfg, embed_text=False)
     model = built.model
     if channels_last:
         model = model.to(memory_format=torch.channels_last)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
+    # The authors' code steps the per-tensor AdamW; ours steps the trainer's (fused) one.
+    opt = (torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4) if not channels_last
+           else make_optimizer(model.parameters(), cfg))
     return cfg, built, model, opt
 
 
@@ -109,6 +115,8 @@ def run(args) -> dict:
     # paths, and the reference-equivalent path gains from it too (--release-memory: glibc default).
     if not args.release_memory:
         retain_freed_memory()
+    if kernels.load() is None:
+        raise SystemExit(f"fused kernels unavailable: {kernels.unavailable_reason()}")
     peaks = {"fp32": peak_gflops(torch.float32), "bf16": peak_gflops(torch.bfloat16)}
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": args.threads,
                            "cores": os.cpu_count(), "torch": torch.__version__,
@@ -123,6 +131,7 @@ def run(args) -> dict:
             waits = {v: [] for v in VARIANTS}
             for r in range(args.rounds):  # interleave the variants so machine noise hits all alike
                 for v, (cfg, built, model, opt) in runs.items():
+                    kernels.set_enabled(cfg.train.fused_kernels)
                     stream = BatchStream(built.train_sampler, r * 1000, r * 1000 + args.steps + 2, 64)
                     step = step_fn(model, opt, VARIANTS[v][0])
                     step(stream.next())  # warm-up

@@ -10,7 +10,8 @@ EXTRAS=${BAKU_EXTRAS:-metaworld,libero,lerobot,dev}
 mkdir -p .cache/mesa  # Mesa's shader cache (the Makefile points MESA_SHADER_CACHE_DIR here)
 
 need_apt=()
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 ffmpeg; do
+# gcc: baku.kernels compiles its fused CPU kernels on first use (PyTorch layers without it).
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 ffmpeg gcc libc6-dev; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then

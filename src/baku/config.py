@@ -172,6 +172,9 @@ class TrainConfig:
     """Torch compute threads (0 = all cores minus data workers)."""
     retain_memory: bool = True
     """CPU: keep freed memory in the process (glibc mallopt) so steps do not re-fault ~1 GB of pages."""
+    fused_kernels: bool = True
+    """CPU bf16: run the encoder's GroupNorm/ReLU/max-pool/FiLM groups as compiled fused kernels
+    (``baku.kernels``; built on first use with the system C compiler, PyTorch layers if none)."""
     log_every: int = 50
     """Steps between log lines (JSONL + TensorBoard)."""
     save_every: int = 5000

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
+from baku.models.fused_layers import norm_act, norm_pool_relu, spatial_expectation
 from baku.models.group_norm import GroupNorm
 
 
@@ -31,10 +31,12 @@ class BasicBlock(nn.Module):
         if stride != 1 or cin != cout:
             self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), _gn(cout))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = F.relu(self.norm1(self.conv1(x)))
-        out = self.norm2(self.conv2(out))
-        return F.relu(out + (x if self.downsample is None else self.downsample(x)))
+    def forward(self, x: torch.Tensor, film: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """[N, Cin, H, W] -> [N, Cout, H/stride, W/stride]; ``film`` = (beta, gamma) [N, Cout] each, applied
+        after the block's final ReLU."""
+        out = norm_act(self.conv1(x), self.norm1)
+        res = x if self.downsample is None else norm_act(self.downsample[0](x), self.downsample[1], relu=False)
+        return norm_act(self.conv2(out), self.norm2, residual=res, film=film)
 
 
 class SpatialSoftmax(nn.Module):
@@ -46,15 +48,7 @@ class SpatialSoftmax(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.conv(x)
-        n, k, h, w = x.shape
-        # Softmax in fp32: bf16 over 121-256 positions loses the peak's sharpness.
-        attn = torch.softmax(x.float().reshape(n, k, h * w), dim=-1)
-        ys = torch.linspace(-1, 1, h, device=x.device)
-        xs = torch.linspace(-1, 1, w, device=x.device)
-        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-        ex = (attn * gx.reshape(1, 1, -1)).sum(-1)
-        ey = (attn * gy.reshape(1, 1, -1)).sum(-1)
-        return torch.stack([ex, ey], dim=-1).reshape(n, 2 * k).to(x.dtype)
+        return spatial_expectation(x).reshape(x.shape[0], -1).to(x.dtype)  # [N, K, 2] -> [N, 2K]: x0 y0 x1 ...
 
 
 class FiLMResNet(nn.Module):
@@ -64,8 +58,8 @@ class FiLMResNet(nn.Module):
 
     def __init__(self, cond_dim: int = 512, out_dim: int = 512, film: bool = True):
         super().__init__()
-        # ReLU after the max-pool, not before: max commutes with the monotone ReLU, so the output and
-        # gradients are the reference's, and ReLU touches a 4x smaller map.
+        # Applied as conv, then norm_pool_relu (GN -> max-pool -> ReLU, see baku.models.fused_layers);
+        # a Sequential only to keep the reference's parameter names.
         self.stem = nn.Sequential(nn.Conv2d(3, 64, 7, 2, 3, bias=False), _gn(64), nn.MaxPool2d(3, 2, 1), nn.ReLU())
         self.blocks = nn.ModuleList([BasicBlock(64, 64), BasicBlock(64, 64), BasicBlock(64, 128, 2),
                                      BasicBlock(128, 128)])
@@ -77,10 +71,11 @@ class FiLMResNet(nn.Module):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
-        x = self.stem(x)
+        x = norm_pool_relu(self.stem[0](x), self.stem[1])
         for i, block in enumerate(self.blocks):
-            x = block(x)
+            film = None
             if self.film is not None and cond is not None:
                 beta, gamma = self.film[i](cond).chunk(2, dim=-1)  # [N, C] each; order as in the reference
-                x = torch.addcmul(beta[:, :, None, None], x, 1 + gamma[:, :, None, None])
+                film = (beta, gamma)
+            x = block(x, film)
         return self.proj(self.pool(x))

@@ -125,6 +125,14 @@ def load_train_state(path, optimizer: torch.optim.Optimizer) -> tuple[int, dict 
             _, idx, name = key.split(".", 2)
             state.setdefault(int(idx), {})[name] = v
     optimizer.load_state_dict({"state": state, "param_groups": json.loads(md["param_groups"])})
+    # Moments were saved contiguous; give them their parameter's strides again (channels-last conv
+    # weights). The fused AdamW kernel walks parameter and moments as flat memory, so a moment with
+    # other strides than its parameter would be updated element-for-wrong-element.
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            for name, v in optimizer.state.get(p, {}).items():
+                if torch.is_tensor(v) and v.shape == p.shape and v.stride() != p.stride():
+                    optimizer.state[p][name] = torch.empty_like(p, dtype=v.dtype).copy_(v)
     torch.set_rng_state(tensors["rng.torch"])
     if torch.cuda.is_available():
         cuda = [tensors[k] for k in sorted(tensors) if k.startswith("rng.cuda.")]

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
+from baku import kernels
 from baku.config import Config, ConfigError, dumps, from_dict  # noqa: F401
 from baku.train import checkpoint as ckpt
 from baku.train.build import build, fingerprint
@@ -42,6 +43,18 @@ def _dist_setup(device_pref: str) -> tuple[int, int, torch.device]:
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if use_cuda else "gloo")
     return rank, world, device
+
+
+def make_optimizer(params, cfg: Config) -> torch.optim.AdamW:
+    """AdamW, as the paper. The fused implementation where torch has one for the device: on our CPU
+    one step over BAKU's ~9M parameters takes ~10 ms instead of ~43 ms for the per-tensor loop (the
+    update rule is the same; the state dict too, so checkpoints resume under either)."""
+    params = list(params)
+    kw = dict(lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    try:
+        return torch.optim.AdamW(params, fused=True, **kw)
+    except (RuntimeError, TypeError, ValueError):  # older torch or a device without a fused kernel
+        return torch.optim.AdamW(params, **kw)
 
 
 def _lr_lambda(cfg: Config):
@@ -105,6 +118,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     torch.set_num_threads(threads)
     if t.retain_memory and device.type == "cpu":
         retain_freed_memory()
+    kernels.set_enabled(t.fused_kernels)
     torch.manual_seed(t.seed)
     built = build(cfg)
     model = built.model.to(device)
@@ -121,7 +135,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
         prefit_head(head, chunks, masks, Path(t.out_dir) / ".cache" / "prefit",
                     fingerprint(built.store, built.train_sampler.episodes.tolist()),
                     log=print if rank == 0 else (lambda *a, **k: None))
-    opt = torch.optim.AdamW(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+    opt = make_optimizer(model.parameters(), cfg)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg))
     start = 0
     ema = EMA(model, t.ema) if t.ema > 0 else None

@@ -1,0 +1,179 @@
+"""Fused CPU kernels for the image encoder's memory-bound layers, compiled on first use.
+
+On CPU the encoder's convolutions run near the bf16 peak; what is left of a training step is
+memory-bound: GroupNorm, ReLU, max-pool, FiLM and residual adds, each a full pass (or several) over a
+large feature map, and the spatial softmax. ``norm_act.c`` and ``spatial_softmax.c`` do each layer
+group in one or two passes per direction, one image at a time so that the passes hit L2 (see
+``baku.models.fused_layers`` for what they replace; measurements in docs/performance.md).
+
+The C files are compiled with the system C compiler (``$CC``, else ``cc``/``gcc``) the first time it is
+needed, ``-O3 -march=native``, into ``$BAKU_KERNEL_CACHE`` (default ``~/.cache/baku/kernels``), keyed
+by a hash of the sources, the flags, the compiler and the CPU, and loaded with ctypes. No compiler, a
+failed build or ``BAKU_KERNELS=0``: :func:`load` returns None once, with a warning saying why, and the
+model runs its plain PyTorch layers (same results to bf16 rounding, slower).
+
+Threads: ctypes releases the GIL, so :func:`parallel` runs one call per torch thread on disjoint
+ranges of images from Python threads; there is no OpenMP runtime in the library to fight torch's.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Callable
+
+_DIR = Path(__file__).parent
+_SOURCES = [_DIR / "norm_act.c", _DIR / "spatial_softmax.c"]
+_HEADERS = [_DIR / "common.h"]
+_FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fPIC", "-shared", "-fno-math-errno", "-std=c11"]
+_PORTABLE_FLAGS = ["-O3", "-fPIC", "-shared", "-fno-math-errno", "-std=c11"]  # a compiler or CPU without the above
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_tried = False
+_error: str | None = None
+_pool: ThreadPoolExecutor | None = None
+_enabled = True
+
+P = ctypes.c_void_p
+I64 = ctypes.c_int64
+INT = ctypes.c_int
+F32 = ctypes.c_float
+_SIGNATURES = {
+    "baku_gn_act_fwd": [P, P, P, P, P, P, P, P, P, I64, I64, I64, INT, INT, F32, INT],
+    "baku_gn_act_bwd": [P, P, P, P, P, P, P, P, P, P, P, P, P, P, I64, I64, I64, INT, INT, INT],
+    "baku_gn_pool_relu_fwd": [P, P, P, P, P, P, P, I64, I64, I64, I64, INT, INT, F32],
+    "baku_gn_pool_relu_bwd": [P, P, P, P, P, P, P, P, P, P, I64, I64, I64, I64, INT, INT],
+    "baku_spatial_softmax_fwd": [P, P, P, P, P, P, I64, I64, I64, INT],
+    "baku_spatial_softmax_bwd": [P, P, P, P, P, P, P, P, I64, I64, I64, INT],
+}
+
+
+_RETURNS_STATUS = {"baku_gn_pool_relu_bwd"}  # 0 = ok, 1 = out of memory
+
+
+def cache_dir() -> Path:
+    if os.environ.get("BAKU_KERNEL_CACHE"):
+        return Path(os.environ["BAKU_KERNEL_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "baku" / "kernels"
+
+
+def _compiler() -> str | None:
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _cpu_key() -> str:
+    try:  # -march=native: a library built for one CPU must not be loaded on another
+        flags = [ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith(("flags", "model name"))]
+        return "\n".join(flags[:2])
+    except OSError:
+        return platform.processor()
+
+
+def _build(cc: str) -> Path:
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
+    text = [p.read_text() for p in _SOURCES + _HEADERS]
+    key = hashlib.sha256("\0".join([*text, " ".join(_FLAGS), version, _cpu_key(),
+                                    platform.machine()]).encode()).hexdigest()[:16]
+    out = cache_dir() / f"baku_kernels-{key}.so"
+    if out.exists():
+        return out
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:  # read-only home: a private temporary folder instead
+        out = Path(tempfile.gettempdir()) / f"baku-kernels-{os.getuid()}" / out.name
+        out.parent.mkdir(parents=True, exist_ok=True)
+    # Build to a private name, then rename: concurrent ranks or an interrupted build never leave a
+    # half-written library under the final name.
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    try:
+        for flags in (_FLAGS, _PORTABLE_FLAGS):
+            proc = subprocess.run([cc, *flags, "-o", tmp, *map(str, _SOURCES), "-lm"], capture_output=True, text=True)
+            if proc.returncode == 0:
+                break
+        if proc.returncode != 0:
+            raise RuntimeError(f"{cc} failed: {proc.stderr.strip()[-2000:]}")
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+def load() -> ctypes.CDLL | None:
+    """The compiled library, building it if needed; None (and one warning) where it cannot be had."""
+    global _lib, _tried, _error
+    if _tried:
+        return _lib
+    with _lock:
+        if _tried:
+            return _lib
+        try:
+            if os.environ.get("BAKU_KERNELS", "1") == "0":
+                raise RuntimeError("disabled by BAKU_KERNELS=0")
+            cc = _compiler()
+            if cc is None:
+                raise RuntimeError("no C compiler found (set CC, or install gcc)")
+            lib = ctypes.CDLL(str(_build(cc)))
+            for name, args in _SIGNATURES.items():
+                fn = getattr(lib, name)
+                fn.argtypes, fn.restype = args, (INT if name in _RETURNS_STATUS else None)
+            _lib = lib
+        except Exception as e:  # any failure means the PyTorch layers, never a crash
+            _error = str(e)
+            if os.environ.get("BAKU_KERNELS", "1") != "0":
+                warnings.warn(f"baku: fused CPU kernels unavailable, using PyTorch layers ({_error})", stacklevel=2)
+        _tried = True
+    return _lib
+
+
+def set_enabled(flag: bool) -> None:
+    """Switch the fused kernels on or off for this process (``train.fused_kernels``)."""
+    global _enabled
+    _enabled = bool(flag)
+
+
+def available() -> bool:
+    """True when the fused kernels are switched on and the library loads."""
+    return _enabled and load() is not None
+
+
+def unavailable_reason() -> str | None:
+    load()
+    return _error
+
+
+def reset() -> None:
+    """Forget the loaded library (tests: rebuild under another cache dir or environment)."""
+    global _lib, _tried, _error
+    with _lock:
+        _lib, _tried, _error = None, False, None
+
+
+def parallel(call: Callable[[int, int], None], n: int, threads: int) -> None:
+    """Run ``call(n0, n1)`` over ``threads`` disjoint ranges of ``range(n)``, the last in this thread."""
+    global _pool
+    threads = max(1, min(threads, n))
+    bounds = [n * i // threads for i in range(threads + 1)]
+    if threads == 1:
+        call(0, n)
+        return
+    if _pool is None or _pool._max_workers < threads - 1:
+        _pool = ThreadPoolExecutor(max_workers=threads - 1, thread_name_prefix="baku-kernel")
+    futures = [_pool.submit(call, bounds[i], bounds[i + 1]) for i in range(threads - 1)]
+    call(bounds[-2], bounds[-1])
+    for f in futures:
+        f.result()
