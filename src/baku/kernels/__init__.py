@@ -12,8 +12,10 @@ by a hash of the sources, the flags, the compiler and the CPU, and loaded with c
 failed build or ``BAKU_KERNELS=0``: :func:`load` returns None once, with a warning saying why, and the
 model runs its plain PyTorch layers (same results to bf16 rounding, slower).
 
-Threads: ctypes releases the GIL, so :func:`parallel` runs one call per torch thread on disjoint
-ranges of images from Python threads; there is no OpenMP runtime in the library to fight torch's.
+Threads: built with ``-fopenmp``, the library's loops run on torch's own OpenMP threads (its
+``libgomp.so.1`` is the one torch loaded; two thread pools spinning on two cores would stall each
+other). Built without it, ctypes releases the GIL and :func:`parallel` runs one call per torch
+thread on disjoint ranges of images from Python threads.
 """
 
 from __future__ import annotations
@@ -34,7 +36,8 @@ from typing import Callable
 _DIR = Path(__file__).parent
 _SOURCES = [_DIR / "norm_act.c", _DIR / "spatial_softmax.c"]
 _HEADERS = [_DIR / "common.h"]
-_FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fPIC", "-shared", "-fno-math-errno", "-std=c11"]
+_FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp", "-fPIC", "-shared", "-fno-math-errno",
+          "-std=c11"]
 _PORTABLE_FLAGS = ["-O3", "-fPIC", "-shared", "-fno-math-errno", "-std=c11"]  # a compiler or CPU without the above
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
@@ -42,6 +45,7 @@ _tried = False
 _error: str | None = None
 _pool: ThreadPoolExecutor | None = None
 _enabled = True
+_openmp = False
 
 P = ctypes.c_void_p
 I64 = ctypes.c_int64
@@ -54,10 +58,11 @@ _SIGNATURES = {
     "baku_gn_pool_relu_bwd": [P, P, P, P, P, P, P, P, P, P, I64, I64, I64, I64, INT, INT],
     "baku_spatial_softmax_fwd": [P, P, P, P, P, P, I64, I64, I64, INT],
     "baku_spatial_softmax_bwd": [P, P, P, P, P, P, P, P, I64, I64, I64, INT],
+    "baku_openmp": [],
 }
 
 
-_RETURNS_STATUS = {"baku_gn_pool_relu_bwd"}  # 0 = ok, 1 = out of memory
+_RETURNS_STATUS = {"baku_gn_pool_relu_bwd", "baku_openmp"}  # pool: 0 = ok, 1 = out of memory
 
 
 def cache_dir() -> Path:
@@ -115,7 +120,7 @@ def _build(cc: str) -> Path:
 
 def load() -> ctypes.CDLL | None:
     """The compiled library, building it if needed; None (and one warning) where it cannot be had."""
-    global _lib, _tried, _error
+    global _lib, _tried, _error, _openmp
     if _tried:
         return _lib
     with _lock:
@@ -124,6 +129,8 @@ def load() -> ctypes.CDLL | None:
         try:
             if os.environ.get("BAKU_KERNELS", "1") == "0":
                 raise RuntimeError("disabled by BAKU_KERNELS=0")
+            import torch  # noqa: F401  (first: its libgomp.so.1 is then the one the library binds to)
+
             cc = _compiler()
             if cc is None:
                 raise RuntimeError("no C compiler found (set CC, or install gcc)")
@@ -132,6 +139,7 @@ def load() -> ctypes.CDLL | None:
                 fn = getattr(lib, name)
                 fn.argtypes, fn.restype = args, (INT if name in _RETURNS_STATUS else None)
             _lib = lib
+            _openmp = bool(lib.baku_openmp())
         except Exception as e:  # any failure means the PyTorch layers, never a crash
             _error = str(e)
             if os.environ.get("BAKU_KERNELS", "1") != "0":
@@ -164,9 +172,10 @@ def reset() -> None:
 
 
 def parallel(call: Callable[[int, int], None], n: int, threads: int) -> None:
-    """Run ``call(n0, n1)`` over ``threads`` disjoint ranges of ``range(n)``, the last in this thread."""
+    """Run ``call(n0, n1)`` over images ``range(n)``: once, when the library threads itself (OpenMP);
+    else over ``threads`` disjoint ranges from Python threads, the last in this thread."""
     global _pool
-    threads = max(1, min(threads, n))
+    threads = 1 if _openmp else max(1, min(threads, n))
     bounds = [n * i // threads for i in range(threads + 1)]
     if threads == 1:
         call(0, n)

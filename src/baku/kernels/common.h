@@ -8,6 +8,16 @@
 #include <string.h>
 
 #define MAXC 1024
+
+/* Images are independent: one per iteration of the OpenMP loop. Built with -fopenmp the library links
+ * libgomp.so.1, which the dynamic loader resolves to the copy torch already loaded, so these loops run
+ * on torch's own intra-op threads (torch.set_num_threads applies; no second pool competes for the
+ * cores). Without OpenMP, the Python side splits the images across threads instead. */
+#ifdef _OPENMP
+#define PARALLEL_FOR _Pragma("omp parallel for schedule(static)")
+#else
+#define PARALLEL_FOR
+#endif
 #define INLINE static inline __attribute__((always_inline))
 /* not fmaxf: its NaN rules keep gcc from vectorizing it */
 #define RELU(z) ((z) > 0.f ? (z) : 0.f)

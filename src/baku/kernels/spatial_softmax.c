@@ -4,13 +4,14 @@
  * Forward: out[n, k] = (sum_p a_p gx_p, sum_p a_p gy_p), a = softmax over p of x[n, :, k], fp32.
  * Saves the per-(n, k) max and 1/sum so the backward recomputes a_p in one pass:
  *   dL/dx_p = a_p ((gx_p - Ex) dEx + (gy_p - Ey) dEy).
- * Images [n0, n1) per call, as in norm_act.c. */
+ * Images [n0, n1) per call, one per OpenMP iteration, as in norm_act.c. */
 #include "common.h"
 
 void baku_spatial_softmax_fwd(const uint16_t *x, const float *gx, const float *gy, float *out, float *mx,
                               float *inv, int64_t n0, int64_t n1, int64_t hw, int k) {
-    float m[MAXC], s[MAXC], sx[MAXC], sy[MAXC];
+    PARALLEL_FOR
     for (int64_t n = n0; n < n1; n++) {
+        float m[MAXC], s[MAXC], sx[MAXC], sy[MAXC];
         const uint16_t *xn = x + n * hw * k;
         for (int j = 0; j < k; j++) { m[j] = -INFINITY; s[j] = sx[j] = sy[j] = 0.f; }
         for (int64_t p = 0; p < hw; p++) {
@@ -40,8 +41,9 @@ void baku_spatial_softmax_fwd(const uint16_t *x, const float *gx, const float *g
 void baku_spatial_softmax_bwd(const float *dout, const uint16_t *x, const float *gx, const float *gy,
                               const float *out, const float *mx, const float *inv, uint16_t *dx, int64_t n0,
                               int64_t n1, int64_t hw, int k) {
-    float ex[MAXC], ey[MAXC], dex[MAXC], dey[MAXC];
+    PARALLEL_FOR
     for (int64_t n = n0; n < n1; n++) {
+        float ex[MAXC], ey[MAXC], dex[MAXC], dey[MAXC];
         const uint16_t *xn = x + n * hw * k;
         uint16_t *dn = dx + n * hw * k;
         const float *m = mx + n * k, *is = inv + n * k;
