@@ -148,15 +148,18 @@ def test_encoder_fused_as_accurate_as_pytorch_layers():
         assert fused <= 1.25 * pytorch + 5e-3, (k, fused, pytorch)
 
 
-def test_thread_split_is_exact():
-    """Images are split between threads; each is computed alone, so the split changes no bit."""
+def test_thread_split_is_exact(monkeypatch):
+    """Images are split between threads (OpenMP, or Python threads where the library was built without
+    it); each image is computed alone, so neither the split nor the threading changes a bit."""
     x = _cl(torch.randn(5, 32, 9, 9)).bfloat16().requires_grad_()
     gn = _gn(32, 3)
     res = []
-    for threads in (1, 2, 3):
-        torch.set_num_threads(threads)
-        y = norm_act(x, gn)
-        res.append((y, *torch.autograd.grad(y.float().sum(), [x, gn.weight])))
+    for openmp in (True, False):
+        monkeypatch.setattr(kernels, "_openmp", openmp and kernels._openmp)
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            y = norm_act(x, gn)
+            res.append((y, *torch.autograd.grad(y.float().sum(), [x, gn.weight])))
     torch.set_num_threads(1)
     for other in res[1:]:
         for a, b in zip(res[0], other):

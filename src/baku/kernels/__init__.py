@@ -7,7 +7,7 @@ group in one or two passes per direction, one image at a time so that the passes
 ``baku.models.fused_layers`` for what they replace; measurements in docs/performance.md).
 
 The C files are compiled with the system C compiler (``$CC``, else ``cc``/``gcc``) the first time it is
-needed, ``-O3 -march=native``, into ``$BAKU_KERNEL_CACHE`` (default ``~/.cache/baku/kernels``), keyed
+needed (``-O2 -ftree-vectorize -march=native -fopenmp``, ~7 s here), into ``$BAKU_KERNEL_CACHE`` (default ``~/.cache/baku/kernels``), keyed
 by a hash of the sources, the flags, the compiler and the CPU, and loaded with ctypes. No compiler, a
 failed build or ``BAKU_KERNELS=0``: :func:`load` returns None once, with a warning saying why, and the
 model runs its plain PyTorch layers (same results to bf16 rounding, slower).
@@ -26,6 +26,7 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 import warnings
@@ -36,9 +37,11 @@ from typing import Callable
 _DIR = Path(__file__).parent
 _SOURCES = [_DIR / "norm_act.c", _DIR / "spatial_softmax.c"]
 _HEADERS = [_DIR / "common.h"]
-_FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp", "-fPIC", "-shared", "-fno-math-errno",
-          "-std=c11"]
-_PORTABLE_FLAGS = ["-O3", "-fPIC", "-shared", "-fno-math-errno", "-std=c11"]  # a compiler or CPU without the above
+# -O2 with the vectorizer: as fast here as -O3 (108 ms of kernels per LIBERO step) and compiles in
+# ~7 s instead of ~13 (-O3 fully unrolls the 64/128-channel loops).
+_FLAGS = ["-O2", "-ftree-vectorize", "-fvect-cost-model=dynamic", "-march=native", "-mprefer-vector-width=512",
+          "-fopenmp", "-fPIC", "-shared", "-fno-math-errno", "-std=c11"]
+_PORTABLE_FLAGS = ["-O2", "-ftree-vectorize", "-fPIC", "-shared", "-fno-math-errno", "-std=c11"]  # other compilers
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _tried = False
@@ -104,6 +107,8 @@ def _build(cc: str) -> Path:
     # half-written library under the final name.
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
+    print(f"baku: compiling the fused CPU kernels into {out.parent} (once per machine, ~10 s)", file=sys.stderr,
+          flush=True)
     try:
         for flags in (_FLAGS, _PORTABLE_FLAGS):
             proc = subprocess.run([cc, *flags, "-o", tmp, *map(str, _SOURCES), "-lm"], capture_output=True, text=True)

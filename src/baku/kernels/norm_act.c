@@ -207,15 +207,15 @@ void baku_gn_act_bwd(const uint16_t *dy, const uint16_t *x, const uint16_t *r, c
         float *dfsn = fs ? dfs_p + n * c : NULL, *dfbn = fs ? dfb_p + n * c : NULL;
 #define BWD(HR, HF, RL) \
     gn_act_bwd_image(dyn, xn, rn, w, b, fsc, ka, kb, dxn, drn, dwn, dbn, dfsn, dfbn, hw, C, g, HR, HF, RL, HR)
-        WITH_CHANNELS(c, switch ((r != NULL) * 4 + (fs != NULL) * 2 + (relu != 0)) {
-            case 0: BWD(0, 0, 0); break;
-            case 1: BWD(0, 0, 1); break;
-            case 2: BWD(0, 1, 0); break;
-            case 3: BWD(0, 1, 1); break;
-            case 4: BWD(1, 0, 0); break;
-            case 5: BWD(1, 0, 1); break;
-            case 6: BWD(1, 1, 0); break;
-            default: BWD(1, 1, 1); break;
+        /* The encoder's combinations get constant flags; any other runs the generic loop (same result,
+         * slower), which keeps the compile at a few seconds. */
+        int has_r = r != NULL, has_fs = fs != NULL, rl = relu != 0;
+        WITH_CHANNELS(c, switch (has_r * 4 + has_fs * 2 + rl) {
+            case 0: BWD(0, 0, 0); break; /* downsample GroupNorm */
+            case 1: BWD(0, 0, 1); break; /* GN -> ReLU */
+            case 5: BWD(1, 0, 1); break; /* GN -> + residual -> ReLU (FiLM off) */
+            case 7: BWD(1, 1, 1); break; /* GN -> + residual -> ReLU -> FiLM */
+            default: BWD(has_r, has_fs, rl); break;
         });
 #undef BWD
     }
