@@ -6,10 +6,12 @@ Machine it was written for: 2 vCPU Sapphire-Rapids-class Xeon (AVX-512 BF16/AMX)
 
 For each config (Meta-World: 1 camera 84x84, no proprio; LIBERO: 2 cameras 128x128 + 9-d
 proprio; batch 64) it writes a dataset to the baku store, then alternates, in one process,
-the reference-equivalent path (fp32, NCHW) and our paths (fp32/bf16, channels-last), each
-reading real batches through the trainer's prefetching loader. Reports samples/s, the
-fraction of step time spent waiting for data, and the fraction of the machine's measured
-matmul peak (FLOPs counted with torch's FlopCounterMode). Prints a table, writes JSON.
+the reference-equivalent path (fp32, NCHW, per-tensor AdamW) and our paths (fp32/bf16,
+channels-last, fused AdamW; bf16 with PyTorch layers and with the fused kernels of baku.kernels,
+which is what `baku train` runs), each reading real batches through the trainer's prefetching
+loader. Reports samples/s, the fraction of step time spent waiting for data, and the fraction of
+the machine's measured matmul peak (FLOPs counted with torch's FlopCounterMode). Prints a table,
+writes JSON.
 """
 
 from __future__ import annotations

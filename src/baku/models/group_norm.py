@@ -1,5 +1,8 @@
 """GroupNorm with a faster CPU backward for channels-last bf16 activations.
 
+Where ``baku.kernels`` is available (the default on CPU), the encoder's GroupNorms run as fused
+kernels instead (``baku.models.fused_layers``); this module is the path without them.
+
 Same module, parameters and forward as ``nn.GroupNorm``. Only the backward differs, and only
 where it measured faster: CPU, bf16, channels-last, large feature maps (the ResNet stem and
 layer1). There torch's ``native_group_norm_backward`` walks channels-last memory slowly; the

@@ -4,7 +4,9 @@ As in the paper and the authors' code: ResNet-18 trained from scratch, only the 
 the first two stages kept (layer3/4 discarded), every BatchNorm replaced by GroupNorm(8),
 FiLM ``h <- (1 + gamma) * h + beta`` after each of the four BasicBlocks, then a 1x1 conv to
 256 keypoint maps, a spatial softmax to 256 expected (x, y) pairs and a Linear to 512.
-1,372,736 parameters with FiLM (978,752 without).
+1,372,736 parameters with FiLM (978,752 without). The GroupNorm groups (with their ReLU, residual
+add, max-pool and FiLM) and the spatial softmax go through ``baku.models.fused_layers``: fused CPU
+kernels for bf16 channels-last training, the same PyTorch layers everywhere else.
 """
 
 from __future__ import annotations
