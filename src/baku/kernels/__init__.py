@@ -169,13 +169,6 @@ def unavailable_reason() -> str | None:
     return _error
 
 
-def reset() -> None:
-    """Forget the loaded library (tests: rebuild under another cache dir or environment)."""
-    global _lib, _tried, _error
-    with _lock:
-        _lib, _tried, _error = None, False, None
-
-
 def parallel(call: Callable[[int, int], None], n: int, threads: int) -> None:
     """Run ``call(n0, n1)`` over images ``range(n)``: once, when the library threads itself (OpenMP);
     else over ``threads`` disjoint ranges from Python threads, the last in this thread."""
