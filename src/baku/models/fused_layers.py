@@ -2,12 +2,13 @@
 stem's GN -> max-pool -> ReLU, and the spatial softmax's expectation.
 
 :func:`norm_act`, :func:`norm_pool_relu` and :func:`spatial_expectation` compute what their
-docstrings say with whichever code applies: the compiled kernels of ``baku.kernels`` for bf16 channels-last tensors on CPU (training
-under autocast, or bf16 inference), plain PyTorch layers everywhere else (fp32, CUDA, no compiler).
+docstrings say with whichever code applies: the compiled kernels of ``baku.kernels`` for bf16
+channels-last tensors on CPU (training under autocast, or bf16 inference), plain PyTorch layers
+everywhere else (fp32, CUDA, no compiler, ``train.fused_kernels=false``).
 Parameters stay in the ``GroupNorm`` modules, so state dicts and checkpoints do not depend on which
 ran. Both codes compute in fp32 and round to bf16 where a bf16 tensor is stored; the fused one rounds
 once per layer group instead of once per layer, so the two agree to bf16 rounding (tested against an
-fp32 computation in ``tests/test_fused_norm.py``).
+fp32 computation in ``tests/test_fused_layers.py``).
 
 Why: on our 2-core Xeon the encoder's convolutions run near the bf16 peak while GroupNorm, ReLU,
 max-pool, FiLM and residual adds each make one or more passes over maps of up to 64 MiB; the fused
