@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import shutil
 import subprocess
 import sys
 
@@ -23,8 +22,7 @@ from baku import kernels
 from baku.models.fused_layers import fused_applies, norm_act, norm_pool_relu, spatial_expectation
 from baku.models.resnet_film import FiLMResNet
 
-pytestmark = pytest.mark.skipif(shutil.which(os.environ.get("CC", "cc")) is None and shutil.which("gcc") is None,
-                                reason="no C compiler: the kernels cannot be built here")
+pytestmark = pytest.mark.skipif(kernels._compiler() is None, reason="no C compiler: the kernels cannot be built here")
 
 REL = 1.5e-2  # relative L2 error allowed; bf16 rounding gives ~2e-3, a wrong formula gives > 1e-1
 
@@ -200,7 +198,7 @@ def test_no_compiler_means_pytorch_layers_and_one_warning(tmp_path):
 
 def test_build_is_cached_and_a_failed_build_leaves_nothing(tmp_path, monkeypatch):
     monkeypatch.setenv("BAKU_KERNEL_CACHE", str(tmp_path / "cache"))
-    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    cc = kernels._compiler()
     first = kernels._build(cc)
     mtime = first.stat().st_mtime_ns
     assert kernels._build(cc) == first and first.stat().st_mtime_ns == mtime  # no second compile

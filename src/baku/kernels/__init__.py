@@ -6,9 +6,9 @@ large feature map, and the spatial softmax. ``norm_act.c`` and ``spatial_softmax
 group in one or two passes per direction, one image at a time so that the passes hit L2 (see
 ``baku.models.fused_layers`` for what they replace; measurements in docs/performance.md).
 
-The C files are compiled with the system C compiler (``$CC``, else ``cc``/``gcc``) the first time it is
-needed (``-O2 -ftree-vectorize -march=native -fopenmp``, ~7 s here), into ``$BAKU_KERNEL_CACHE`` (default ``~/.cache/baku/kernels``), keyed
-by a hash of the sources, the flags, the compiler and the CPU, and loaded with ctypes. No compiler, a
+The C files are compiled with the system C compiler (``$CC``, else ``cc``/``gcc``) the first time
+they are needed (``-O2 -ftree-vectorize -march=native -fopenmp``, ~7 s here), into
+``$BAKU_KERNEL_CACHE`` (default ``~/.cache/baku/kernels``), keyed by a hash of the sources, the flags, the compiler and the CPU, and loaded with ctypes. No compiler, a
 failed build or ``BAKU_KERNELS=0``: :func:`load` returns None once, with a warning saying why, and the
 model runs its plain PyTorch layers (same results to bf16 rounding, slower).
 
@@ -47,6 +47,7 @@ _lib: ctypes.CDLL | None = None
 _tried = False
 _error: str | None = None
 _pool: ThreadPoolExecutor | None = None
+_pool_workers = 0
 _enabled = True
 _openmp = False
 
@@ -172,14 +173,15 @@ def unavailable_reason() -> str | None:
 def parallel(call: Callable[[int, int], None], n: int, threads: int) -> None:
     """Run ``call(n0, n1)`` over images ``range(n)``: once, when the library threads itself (OpenMP);
     else over ``threads`` disjoint ranges from Python threads, the last in this thread."""
-    global _pool
+    global _pool, _pool_workers
     threads = 1 if _openmp else max(1, min(threads, n))
     bounds = [n * i // threads for i in range(threads + 1)]
     if threads == 1:
         call(0, n)
         return
-    if _pool is None or _pool._max_workers < threads - 1:
+    if _pool_workers < threads - 1:
         _pool = ThreadPoolExecutor(max_workers=threads - 1, thread_name_prefix="baku-kernel")
+        _pool_workers = threads - 1
     futures = [_pool.submit(call, bounds[i], bounds[i + 1]) for i in range(threads - 1)]
     call(bounds[-2], bounds[-1])
     for f in futures:

@@ -47,11 +47,16 @@ def _cl(t: torch.Tensor) -> torch.Tensor:
     return t.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
 
 
+def _kernel_input(x: torch.Tensor) -> bool:
+    """True where the compiled kernels can read x: CPU, bf16, non-empty 4-d channels-last."""
+    return (x.device.type == "cpu" and x.dtype == torch.bfloat16 and x.dim() == 4 and x.numel() > 0
+            and x.shape[1] <= MAX_CHANNELS and x.is_contiguous(memory_format=torch.channels_last)
+            and kernels.available())
+
+
 def fused_applies(x: torch.Tensor, norm: nn.GroupNorm) -> bool:
     """True where the compiled kernels take this tensor: CPU, bf16, 4-d channels-last, affine GN."""
-    return (x.device.type == "cpu" and x.dtype == torch.bfloat16 and x.dim() == 4 and norm.affine
-            and x.shape[1] <= MAX_CHANNELS and x.shape[1] % norm.num_groups == 0 and x.numel() > 0
-            and x.is_contiguous(memory_format=torch.channels_last) and kernels.available())
+    return norm.affine and x.dim() == 4 and x.shape[1] % norm.num_groups == 0 and _kernel_input(x)
 
 
 class _NormAct(torch.autograd.Function):
@@ -136,8 +141,7 @@ def spatial_expectation(x: torch.Tensor) -> torch.Tensor:
     n, k, h, w = x.shape
     gy, gx = torch.meshgrid(torch.linspace(-1, 1, h, device=x.device), torch.linspace(-1, 1, w, device=x.device),
                             indexing="ij")
-    if (x.device.type == "cpu" and x.dtype == torch.bfloat16 and k <= MAX_CHANNELS and x.numel() > 0
-            and x.is_contiguous(memory_format=torch.channels_last) and kernels.available()):
+    if _kernel_input(x):
         return _SpatialExpectation.apply(x, gx.reshape(-1).contiguous(), gy.reshape(-1).contiguous())
     attn = torch.softmax(x.float().reshape(n, k, h * w), dim=-1)
     return torch.stack([(attn * gx.reshape(1, 1, -1)).sum(-1), (attn * gy.reshape(1, 1, -1)).sum(-1)], dim=-1)
