@@ -10,7 +10,8 @@ The C files are compiled with the system C compiler (``$CC``, else ``cc``/``gcc`
 they are needed (``-O2 -ftree-vectorize -march=native -fopenmp``, ~7 s here), into
 ``$BAKU_KERNEL_CACHE`` (default ``~/.cache/baku/kernels``), keyed by a hash of the sources, the
 flags, the compiler and the CPU, and loaded with ctypes. No compiler, a failed build or
-``BAKU_KERNELS=0``: :func:`load` returns None once, with a warning saying why, and the model runs its plain PyTorch layers (same results to bf16 rounding, slower).
+``BAKU_KERNELS=0``: :func:`load` returns None once, with a warning saying why, and the model runs
+its plain PyTorch layers (same results to bf16 rounding, slower).
 
 Threads: built with ``-fopenmp``, the library's loops run on torch's own OpenMP threads (its
 ``libgomp.so.1`` is the one torch loaded; two thread pools spinning on two cores would stall each
