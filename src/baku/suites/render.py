@@ -11,11 +11,24 @@ way is evaluated on images rendered the same way. Two settings:
 
 The backend is chosen by ``MUJOCO_GL`` before ``mujoco`` is imported; we default it to
 ``egl`` (an unset value makes MuJoCo-based packages try ``glfw``, which needs a display).
+
+**Sharing a process with other MuJoCo renderers.** An OpenGL context is *current* per
+thread, and GL calls go to whichever context is current. ``mujoco.Renderer`` (ours) makes
+its own context current before each render, so our frames are right whatever else exists.
+gymnasium's ``MujocoRenderer`` (Meta-World's ``env.render()``) does not: it makes its
+context current once, at creation, and then renders into whatever is current. After one of
+ours had rendered, its frames came out of our context, with our model's textures and
+buffers (wrong images, silently). MuJoCo's EGL context also calls ``eglReleaseThread`` when
+created and freed, which unbinds any other context of the thread. So every GL-touching
+call of ``CameraRenderer`` (create, render, close) saves the thread's current context and
+makes it current again afterwards (``_KeepCurrent``) unless it was one of ours or none.
+With only our renderers (``baku eval``) that is one ``eglGetCurrentContext`` per frame.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +95,96 @@ def apply_render_setting(model, setting: str) -> None:
         model.vis.quality.offsamples = 0
 
 
+def _gl_backend() -> str:
+    return os.environ.get("MUJOCO_GL", "").lower()
+
+
+def _context_id(ctx) -> int | None:
+    """A comparable id of a native context handle (EGL/OSMesa pointer, GLFW window); None if null."""
+    if ctx is None or not ctx:
+        return None
+    import ctypes
+
+    addr = getattr(ctx, "address", None)  # PyOpenGL's opaque pointers (EGL)
+    if addr is None:
+        try:
+            addr = ctypes.cast(ctx, ctypes.c_void_p).value
+        except (TypeError, ctypes.ArgumentError):
+            addr = id(ctx)
+    return addr or None
+
+
+class _KeepCurrent:
+    """``with _KeepCurrent():`` restores the thread's current GL context on exit.
+
+    Does nothing when no context was current or when it was one of ours (``OURS``: ours
+    make themselves current before each render, so they need no restoring). EGL: display,
+    draw and read surfaces and context; OSMesa: context and its colour buffer (pointer,
+    type, size); GLFW: the window. A restore that fails warns (the other renderer's next
+    frame cannot be right) rather than raising over a frame that was rendered correctly.
+    """
+
+    OURS: set[int] = set()
+
+    def __init__(self):
+        self.backend, self.saved = _gl_backend(), None
+
+    def __enter__(self):
+        try:
+            self.saved = self._save()
+        except Exception:  # noqa: BLE001  no GL bindings for this backend: nothing to keep
+            self.saved = None
+        return self
+
+    def _save(self):
+        if self.backend == "egl":
+            from mujoco.egl import egl_ext as EGL
+
+            ctx = EGL.eglGetCurrentContext()
+            if _context_id(ctx) in self.OURS | {None}:
+                return None
+            return (ctx, EGL.eglGetCurrentDisplay(), EGL.eglGetCurrentSurface(EGL.EGL_DRAW),
+                    EGL.eglGetCurrentSurface(EGL.EGL_READ))
+        if self.backend == "osmesa":
+            from OpenGL import osmesa
+
+            ctx = osmesa.OSMesaGetCurrentContext()
+            if _context_id(ctx) in self.OURS | {None}:
+                return None
+            width, height, _, buffer = osmesa.OSMesaGetColorBuffer(ctx)
+            return (ctx, buffer, osmesa.OSMesaGetIntegerv(osmesa.OSMESA_TYPE), width, height)
+        if self.backend == "glfw":
+            import glfw
+
+            win = glfw.get_current_context()
+            return None if _context_id(win) in self.OURS | {None} else (win,)
+        return None
+
+    def __exit__(self, *exc):
+        if self.saved is None:
+            return False
+        ok = True
+        if self.backend == "egl":
+            from mujoco.egl import egl_ext as EGL
+
+            ctx, display, draw, read = self.saved
+            ok = bool(EGL.eglMakeCurrent(display, draw, read, ctx))
+        elif self.backend == "osmesa":
+            from OpenGL import osmesa
+
+            ok = bool(osmesa.OSMesaMakeCurrent(*self.saved))
+        elif self.backend == "glfw":
+            import glfw
+
+            glfw.make_context_current(self.saved[0])
+        if not ok:
+            warnings.warn("baku's renderer could not make the OpenGL context that was current before it "
+                          "rendered current again; another MuJoCo renderer in this thread that relies on its "
+                          "context staying current (gymnasium's) will not render correctly until it makes "
+                          "its own context current", RuntimeWarning, stacklevel=3)
+        return False
+
+
 class CameraRenderer:
     """Renders named cameras of one MjModel/MjData into uint8[H, W, 3] upright images.
 
@@ -96,10 +199,16 @@ class CameraRenderer:
         if model.vis.global_.offwidth < size or model.vis.global_.offheight < size:
             model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
             model.vis.global_.offheight = max(model.vis.global_.offheight, size)
+        self._renderer, self._ctx_id = None, None
         try:
-            self._renderer = mujoco.Renderer(model, self.size, self.size)
+            with _KeepCurrent():  # creation makes the new context current (EGL: releases the old one)
+                self._renderer = mujoco.Renderer(model, self.size, self.size)
         except Exception as e:  # noqa: BLE001  GL context creation failures come as several types
             raise RenderBackendError(backend_help(f"{type(e).__name__}: {e}")) from None
+        gl = getattr(self._renderer, "_gl_context", None)
+        self._ctx_id = _context_id(getattr(gl, "_context", None))
+        if self._ctx_id is not None:
+            _KeepCurrent.OURS.add(self._ctx_id)
         self._ids: dict[str, int] = {}
 
     def camera_names(self) -> list[str]:
@@ -115,16 +224,30 @@ class CameraRenderer:
 
     def render(self, data, camera: str) -> np.ndarray:
         """uint8[size, size, 3], a fresh contiguous array."""
+        if self._renderer is None:
+            raise RuntimeError("render() called after close()")
         self._renderer.update_scene(data, camera=self.camera_id(camera))
-        img = self._renderer.render()
+        with _KeepCurrent():  # mujoco.Renderer.render makes our context current first
+            img = self._renderer.render()
         if self.flip:
             img = img[::-1, ::-1]
         return np.ascontiguousarray(img)
 
     def close(self) -> None:
         r, self._renderer = getattr(self, "_renderer", None), None
-        if r is not None:
-            try:
+        if r is None:
+            return
+        try:
+            with _KeepCurrent():  # freeing releases the thread's current context (eglReleaseThread)
+                gl = getattr(r, "_gl_context", None)
+                if gl is not None and getattr(r, "_mjr_context", None) is not None:
+                    # mujoco.Renderer.close frees the GL context before the MjrContext, whose GL
+                    # objects would then be deleted in whatever context is current: free them in ours.
+                    gl.make_current()
+                    r._mjr_context.free()
+                    r._mjr_context = None
                 r.close()
-            except Exception:  # noqa: BLE001  closing a dead context at interpreter exit
-                pass
+        except Exception:  # noqa: BLE001  closing a dead context at interpreter exit
+            pass
+        # After the close: a context of ours current at entry must not be "restored" once freed.
+        _KeepCurrent.OURS.discard(getattr(self, "_ctx_id", None))
