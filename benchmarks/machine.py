@@ -71,7 +71,24 @@ def machine_info() -> dict:
     except ImportError:  # the client-only environment has no torch
         info["torch"] = None
     info["omp_num_threads"] = os.environ.get("OMP_NUM_THREADS")
+    info["source"] = source_info()
     return info
+
+
+def source_info() -> dict:
+    """The commit the benchmark ran from and the source files that differed from it (uncommitted
+    edits change what is measured: a figure from a dirty tree names the files)."""
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "src", "clients", "benchmarks"], cwd=root,
+                               capture_output=True, text=True, timeout=10).stdout.split("\n")
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "modified": None}
+    return {"commit": head or None, "modified": [ln[3:] for ln in dirty if ln.strip()]}
 
 
 def load_info() -> dict:
