@@ -24,14 +24,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shlex
 import sys
 import time
 from pathlib import Path
 
 # Run as ``python benchmarks/metaworld.py``, this folder is sys.path[0] and this file would
-# shadow the ``metaworld`` package: drop the folder from the path.
+# shadow the ``metaworld`` package: import the shared machine record first, then drop the folder.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import load_info, machine_info, quiet_label  # noqa: E402
+
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 VARIANTS = {
@@ -39,21 +41,6 @@ VARIANTS = {
     "cpu-state": {"tasks": "paper", "obs": "state", "steps": 20_000},
     "cpu-pixels": {"tasks": "mt10", "obs": "pixels", "steps": 15_000},
 }
-
-
-def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import torch
-
-    return {"cpus": os.cpu_count(), "cpu": cpu, "torch": torch.__version__, "cuda": torch.cuda.is_available(),
-            "python": platform.python_version(), "load_avg_start": os.getloadavg()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,8 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     v = VARIANTS[a.variant]
     tasks, steps, obs = a.tasks or v["tasks"], a.steps or v["steps"], v["obs"]
     work = Path(a.work)
+    before = load_info()
     header = {"command": " ".join(shlex.quote(x) for x in [sys.executable, *sys.argv]), "variant": a.variant,
-              "machine": machine(), "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+              "machine": machine_info(), "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     print(f"# {header['command']}\n# {header['machine']}", flush=True)
     data = work / f"data-{tasks.replace(',', '+')}-{a.demos}-{obs}"
     t0 = time.perf_counter()
@@ -106,8 +94,10 @@ def main(argv: list[str] | None = None) -> int:
            "batch_size": a.batch_size, "collect_s": t_collect, "train_s": t_train, "eval_s": res["timing"]["wall_s"],
            "expert_success": {t: s["success_rate"] for t, s in col["expert"].items()},
            "results": {t: {k: r[k] for k in ("successes", "episodes", "rate", "ci95")} for t, r in res["tasks"].items()},
-           "mean": res["mean"], "eval_timing": res["timing"], "load_avg_end": os.getloadavg(),
-           "paper_mean": 0.79}
+           "mean": res["mean"], "eval_timing": res["timing"], "paper_mean": 0.79,
+           # own threads: the trainer's compute threads, or the evaluation workers, whichever is more
+           "load": quiet_label(before, load_info(),
+                               own_threads=max(cfg.train.threads or os.cpu_count() or 1, a.workers))}
     Path(a.out).mkdir(parents=True, exist_ok=True)
     path = Path(a.out) / f"metaworld-{a.variant}.json"
     path.write_text(json.dumps(out, indent=1))

@@ -1,7 +1,7 @@
 """Round-trip latency of ``baku serve`` on this machine: 1, 4 and 16 concurrent robots, each at 10 Hz.
 
-    python benchmarks/serve_latency.py                      # full run, ~2-3 min on 2 cores
-    python benchmarks/serve_latency.py --quick              # fewer requests
+    flock /tmp/baku-heavy.lock .venv/bin/python benchmarks/serve_latency.py   # full run, ~10 min
+    python benchmarks/serve_latency.py --quick              # 15 requests per robot, no p99
     python benchmarks/serve_latency.py --threads 2 --precision bf16 --out benchmarks/results/serve_latency.json
 
 Two policy sizes, the real BAKU architecture with random weights (latency does not depend on the
@@ -10,17 +10,22 @@ weights): Meta-World-sized (1 camera 84x84, no proprio, chunk 10) and xArm-sized
 ``FixedRateLoop`` at 10 Hz (the paper's control rate) in a thread of this process; the server is a
 separate ``baku serve`` process. Frames are sent raw (uint8) or as JPEG (quality 90).
 
-Reported per setting: round trip (client send -> reply decoded) p50/p95/p99, the server's pure
-inference time (``infer_ms``) and queueing (``queue_ms``, waiting for the one inference thread),
-and missed 10 Hz deadlines. Prints a table and writes JSON.
+Reported per setting, from ``--samples`` requests in all (default 1,000, split over the robots;
+a p99 from fewer is one or two observations, so it is null below 1,000): the round trip
+(client send -> reply decoded) p50/p95/p99 without the client's frame encoding, the same with
+it (``call_*``: what a robot's ``infer()`` call costs, JPEG compression included), the encoding
+alone, the server's pure inference time (``infer_ms``) and queueing (``queue_ms``, waiting for
+the one inference thread), and missed 10 Hz deadlines. The JSON records the machine and the load
+before and after, and says "quiet" only by the rule in benchmarks/machine.py. Prints a table and
+writes JSON.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
-import platform
 import sys
 import tempfile
 import threading
@@ -29,27 +34,15 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import load_info, machine_info, percentiles, quiet_label  # noqa: E402
+
 MODELS = {
     "metaworld": dict(preset_name="metaworld", cameras=["corner"], image_size=84, proprio_dim=4, action_dim=4,
                       overrides=["data.chunk=10"]),
     "xarm": dict(preset_name="xarm", cameras=["cam0", "cam1", "cam2", "cam3"], image_size=128, proprio_dim=8,
                  action_dim=7, overrides=["data.chunk=20"]),
 }
-
-
-def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import torch
-
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
-            "platform": platform.platform(), "load_average_at_start": os.getloadavg()}
 
 
 def one_setting(url: str, meta: dict, clients: int, jpeg: bool, requests: int, hz: float) -> dict:
@@ -74,29 +67,31 @@ def one_setting(url: str, meta: dict, clients: int, jpeg: bool, requests: int, h
         c.reset()
         barrier.wait()
         time.sleep(i / (hz * clients))  # spread the robots' phases over one period, as real robots would be
-        rtt, infer, queue, enc = [], [], [], []
+        rtt, call, infer, queue, enc = [], [], [], [], []
         loop = FixedRateLoop(hz)
         for _ in loop.ticks(max_steps=requests):
             t0 = time.perf_counter()
             out = c.infer(obs)
-            enc.append((time.perf_counter() - t0) * 1e3 - out["rtt_ms"])
+            call.append((time.perf_counter() - t0) * 1e3)  # encode + round trip, what the robot waits
+            enc.append(call[-1] - out["rtt_ms"])
             rtt.append(out["rtt_ms"])
             infer.append(out["timing"]["infer_ms"])
             queue.append(out["timing"]["queue_ms"])
         c.close()
         with lock:
-            results.append({"rtt": rtt, "infer": infer, "queue": queue, "encode": enc,
+            results.append({"rtt": rtt, "call": call, "infer": infer, "queue": queue, "encode": enc,
                              "missed": loop.stats.missed, "overruns": loop.stats.overruns})
 
     threads = [threading.Thread(target=robot, args=(i,)) for i in range(clients)]
     [t.start() for t in threads]
     [t.join() for t in threads]
     cat = lambda k: np.concatenate([r[k] for r in results])  # noqa: E731
-    rtt = cat("rtt")
+    rtt, call = percentiles(cat("rtt")), percentiles(cat("call"))  # p99: None below 1,000 samples
     wire = len(P.pack({"obs": P.encode_obs(obs, 90 if jpeg else None)}))
-    return {"clients": clients, "images": "jpeg" if jpeg else "raw", "request_bytes": wire, "n": int(rtt.size),
-            "rtt_p50_ms": float(np.percentile(rtt, 50)), "rtt_p95_ms": float(np.percentile(rtt, 95)),
-            "rtt_p99_ms": float(np.percentile(rtt, 99)), "infer_p50_ms": float(np.percentile(cat("infer"), 50)),
+    return {"clients": clients, "images": "jpeg" if jpeg else "raw", "request_bytes": wire, "n": rtt["n"],
+            "rtt_p50_ms": rtt["median_ms"], "rtt_p95_ms": rtt["p95_ms"], "rtt_p99_ms": rtt["p99_ms"],
+            "call_p50_ms": call["median_ms"], "call_p95_ms": call["p95_ms"], "call_p99_ms": call["p99_ms"],
+            "infer_p50_ms": float(np.percentile(cat("infer"), 50)),
             "queue_p50_ms": float(np.percentile(cat("queue"), 50)),
             "client_encode_p50_ms": float(np.percentile(cat("encode"), 50)),
             "missed_deadlines": int(sum(r["missed"] for r in results)),
@@ -107,8 +102,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default="metaworld,xarm")
     ap.add_argument("--clients", default="1,4,16")
-    ap.add_argument("--requests", type=int, default=40, help="requests per client per setting")
-    ap.add_argument("--quick", action="store_true", help="15 requests per client")
+    ap.add_argument("--samples", type=int, default=1000,
+                    help="requests per setting, split over the robots (>= 1,000 for a p99)")
+    ap.add_argument("--requests", type=int, default=0, help="requests per robot per setting (overrides --samples)")
+    ap.add_argument("--quick", action="store_true", help="15 requests per robot (no p99)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads of the server (1: on a shared machine more threads spin and contend)")
     ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="server inference precision")
@@ -121,16 +118,17 @@ def main() -> int:
     from baku.serve.random_checkpoint import random_checkpoint
     from baku_client import PolicyClient
 
-    requests = 15 if args.quick else args.requests
-    info = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": machine(),
-            "note": "load_average_at_start above ~1 means other jobs shared the CPU: numbers are then upper bounds",
+    def per_robot(n: int) -> int:
+        return 15 if args.quick else args.requests or math.ceil(args.samples / n)
+
+    before = load_info()
+    info = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": machine_info(),
             "server_threads": args.threads, "precision": args.precision, "max_batch": args.max_batch,
-            "hz": args.hz, "requests_per_client": requests,
+            "hz": args.hz, "requests_per_robot": {n: per_robot(int(n)) for n in args.clients.split(",")},
             "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
     print(f"# {info['command']}\n# {info['machine']['cpu']}, {info['machine']['cores']} cores, torch "
           f"{info['machine']['torch']}, server threads {args.threads}, {args.precision}, max batch "
-          f"{args.max_batch}; load average at start "
-          f"{info['machine']['load_average_at_start'][0]:.1f}")
+          f"{args.max_batch}; load average at start {before['load1']:.2f}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.models.split(","):
@@ -140,12 +138,17 @@ def main() -> int:
                 meta = PolicyClient(srv.url).metadata
                 for n in (int(x) for x in args.clients.split(",")):
                     for jpeg in (False, True):
-                        r = {"model": name, **one_setting(srv.url, meta, n, jpeg, requests, args.hz)}
+                        r = {"model": name, **one_setting(srv.url, meta, n, jpeg, per_robot(n), args.hz)}
                         rows.append(r)
-                        print(f"{name:9s} {n:3d} clients {r['images']:4s} {r['request_bytes'] / 1024:7.1f} KiB  rtt "
-                              f"p50 {r['rtt_p50_ms']:7.1f}  p95 {r['rtt_p95_ms']:7.1f}  p99 {r['rtt_p99_ms']:7.1f} ms"
+                        p99 = "—" if r["rtt_p99_ms"] is None else f"{r['rtt_p99_ms']:.1f}"
+                        cp99 = "—" if r["call_p99_ms"] is None else f"{r['call_p99_ms']:.1f}"
+                        print(f"{name:9s} {n:3d} clients {r['images']:4s} {r['request_bytes'] / 1024:7.1f} KiB  n "
+                              f"{r['n']:5d}  rtt p50 {r['rtt_p50_ms']:6.1f} p95 {r['rtt_p95_ms']:6.1f} p99 {p99:>6s} ms"
+                              f" | with encoding p50 {r['call_p50_ms']:6.1f} p99 {cp99:>6s}"
                               f"  (infer {r['infer_p50_ms']:6.1f}, queue {r['queue_p50_ms']:6.1f}) missed "
                               f"{r['missed_deadlines']}", flush=True)
+    info["load"] = quiet_label(before, load_info(), own_threads=args.threads + 1)  # server + this client process
+    print(f"# {info['load']['label']}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({**info, "results": rows}, indent=1))
