@@ -69,7 +69,8 @@ def _cfg(data, out, name, steps, extra=()):
 
 def test_resume_continuity(toy_dataset, tmp_path):
     """N steps in one go == N/2, stop, resume N/2 (weights, optimizer, RNG, data stream)."""
-    extra = ("train.ema=0.9", "train.schedule=cosine", "train.warmup_steps=3", "train.grad_clip=1.0")
+    extra = ("train.ema=0.9", "train.schedule=cosine", "train.warmup_steps=3", "train.grad_clip=1.0",
+             "train.val_every=4")  # every head, validation, extension: tests/test_resume.py
     straight = train(_cfg(toy_dataset, tmp_path, "straight", 16, extra))
     half = train(_cfg(toy_dataset, tmp_path, "half", 16, extra), max_steps=8)
     assert (half / "checkpoints" / "latest").read_text() == "step_00000008"
@@ -81,7 +82,7 @@ def test_resume_continuity(toy_dataset, tmp_path):
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
     steps = [json.loads(line)["step"] for line in open(resumed / "log.jsonl")]
-    assert steps == [8, 10, 16]  # logs continue in the same file
+    assert steps == [4, 8, 10, 12, 16]  # logs continue in the same file (log_every=10, val_every=4)
 
 
 def test_bad_dataset_is_refused_before_training(toy_dataset, tmp_path):

@@ -6,7 +6,8 @@ A checkpoint is a folder ``<run>/checkpoints/step_XXXXXXXX/``:
   normalizer and the instruction-embedding table; its metadata holds the resolved config,
   the data spec, the normalization statistics and the step, so evaluation and serving
   need nothing else.
-- ``train_state.safetensors``: optimizer moments, RNG state, raw weights when EMA is on;
+- ``train_state.safetensors``: optimizer moments, RNG state (torch CPU, the training CUDA device,
+  numpy, python ``random``), raw weights when EMA is on;
   metadata holds the optimizer's param groups and the step. Only ``--resume`` reads it.
 
 The folder is written under a temporary name and renamed; ``checkpoints/latest`` names
@@ -29,6 +30,7 @@ MODEL_FILE, STATE_FILE = "model.safetensors", "train_state.safetensors"
 
 
 from baku.errors import CheckpointError  # noqa: E402  (torch-free, for the CLI)
+from baku.train import rng  # noqa: E402
 
 
 def _tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -36,8 +38,9 @@ def _tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def save_checkpoint(run_dir: Path, step: int, model_sd: dict, meta: dict, optimizer: torch.optim.Optimizer,
-                    raw_sd: dict | None = None, keep: int = 2) -> Path:
-    """Write checkpoint ``step`` of ``run_dir``; ``meta`` = {config, spec, stats} (JSON-able)."""
+                    raw_sd: dict | None = None, keep: int = 2, device: torch.device | None = None) -> Path:
+    """Write checkpoint ``step`` of ``run_dir``; ``meta`` = {config, spec, stats} (JSON-able).
+    ``device``: the training device, whose CUDA generator is saved with the CPU, numpy and python ones."""
     ck_root = Path(run_dir) / "checkpoints"
     ck_root.mkdir(parents=True, exist_ok=True)
     name = f"step_{step:08d}"
@@ -53,10 +56,9 @@ def save_checkpoint(run_dir: Path, step: int, model_sd: dict, meta: dict, optimi
     for idx, st in osd["state"].items():
         for k, v in st.items():
             state[f"opt.{idx}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
-    state["rng.torch"] = torch.get_rng_state()
-    if torch.cuda.is_available():
-        for i, s in enumerate(torch.cuda.get_rng_state_all()):
-            state[f"rng.cuda.{i}"] = s
+    # The state after step ``step``'s update: the trainer runs validation and other side work in
+    # rng.isolated(), so nothing has drawn from the generators since (see baku.train.rng).
+    state.update(rng.capture(device))
     if raw_sd is not None:
         state.update({f"raw.{k}": v for k, v in raw_sd.items()})
     save_file(_tensors(state), str(tmp / STATE_FILE),
@@ -113,8 +115,9 @@ def load_weights(path) -> dict[str, torch.Tensor]:
     return load_file(str(resolve(path) / MODEL_FILE))
 
 
-def load_train_state(path, optimizer: torch.optim.Optimizer) -> tuple[int, dict | None]:
-    """Restore optimizer moments and RNG; returns (step, raw weights or None)."""
+def load_train_state(path, optimizer: torch.optim.Optimizer,
+                     device: torch.device | None = None) -> tuple[int, dict | None]:
+    """Restore optimizer moments and RNG (``device``'s CUDA generator); returns (step, raw weights or None)."""
     ck = resolve(path)
     tensors = load_file(str(ck / STATE_FILE))
     with safe_open(str(ck / STATE_FILE), "pt") as f:
@@ -133,10 +136,6 @@ def load_train_state(path, optimizer: torch.optim.Optimizer) -> tuple[int, dict 
             for name, v in optimizer.state.get(p, {}).items():
                 if torch.is_tensor(v) and v.shape == p.shape and v.stride() != p.stride():
                     optimizer.state[p][name] = torch.empty_like(p, dtype=v.dtype).copy_(v)
-    torch.set_rng_state(tensors["rng.torch"])
-    if torch.cuda.is_available():
-        cuda = [tensors[k] for k in sorted(tensors) if k.startswith("rng.cuda.")]
-        if len(cuda) == torch.cuda.device_count():
-            torch.cuda.set_rng_state_all(cuda)
+    rng.restore(tensors, device)
     raw = {k[4:]: v for k, v in tensors.items() if k.startswith("raw.")}
     return int(md["step"]), (raw or None)

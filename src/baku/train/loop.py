@@ -24,6 +24,7 @@ import torch.distributed as dist
 from baku import kernels
 from baku.config import Config, ConfigError, dumps, from_dict  # noqa: F401
 from baku.train import checkpoint as ckpt
+from baku.train import rng
 from baku.train.build import build, fingerprint
 from baku.train.loader import BatchStream
 from baku.train.logger import RunLogger
@@ -91,9 +92,12 @@ def _to_device(batch: dict, device: torch.device) -> dict:
 
 
 def _validate(model, sampler, cfg: Config, device, autocast) -> float:
+    """Mean loss over ``train.val_batches`` fixed validation batches. Seeded and isolated from the
+    training stream (the diffusion head draws noise and timesteps): the value depends on the weights
+    only, and a run that validates resumes like one that does not."""
     model.eval()
     losses = []
-    with torch.no_grad(), autocast():
+    with rng.isolated(device, seed=cfg.train.seed + 1), torch.no_grad(), autocast():
         for i in range(cfg.train.val_batches):
             b = sampler.batch(i, min(cfg.train.batch_size, 64))
             losses.append(float(model.loss(_to_device({k: torch.from_numpy(v) for k, v in b.as_dict().items()},
@@ -119,7 +123,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     if t.retain_memory and device.type == "cpu":
         retain_freed_memory()
     kernels.set_enabled(t.fused_kernels)
-    torch.manual_seed(t.seed)
+    rng.seed_all(t.seed)
     built = build(cfg)
     model = built.model.to(device)
     if t.channels_last:
@@ -132,15 +136,16 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
         from baku.train.prefit import prefit_head
 
         chunks, masks = _fit_chunks(built, model)
-        prefit_head(head, chunks, masks, Path(t.out_dir) / ".cache" / "prefit",
-                    fingerprint(built.store, built.train_sampler.episodes.tolist()),
-                    log=print if rank == 0 else (lambda *a, **k: None))
+        with rng.isolated(device):  # fitted or restored from the cache: the same stream afterwards
+            prefit_head(head, chunks, masks, Path(t.out_dir) / ".cache" / "prefit",
+                        fingerprint(built.store, built.train_sampler.episodes.tolist()),
+                        log=print if rank == 0 else (lambda *a, **k: None))
     opt = make_optimizer(model.parameters(), cfg)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg))
     start = 0
     ema = EMA(model, t.ema) if t.ema > 0 else None
     if resume is not None and (run_dir / "checkpoints" / "latest").exists():
-        start, raw = ckpt.load_train_state(run_dir, opt)
+        start, raw = ckpt.load_train_state(run_dir, opt, device)
         weights = ckpt.load_weights(run_dir)
         model.load_state_dict(raw if raw is not None else weights)
         if ema is not None:
@@ -158,8 +163,9 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
         return contextlib.nullcontext()
 
     stop = min(t.steps, max_steps if max_steps is not None else t.steps)
-    stream = BatchStream(built.train_sampler, start, stop, t.batch_size, rank, world, cfg.data.num_workers,
-                         cfg.data.prefetch, pin=device.type == "cuda")
+    with rng.isolated(device):  # a DataLoader iterator draws its workers' base seed from torch's generator
+        stream = BatchStream(built.train_sampler, start, stop, t.batch_size, rank, world, cfg.data.num_workers,
+                             cfg.data.prefetch, pin=device.type == "cuda")
     logger = RunLogger(run_dir, enabled=rank == 0)
     bar = None
     if rank == 0 and t.progress and stop > start:
@@ -175,7 +181,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
             return
         sd = ema.shadow if ema is not None else model.state_dict()
         ckpt.save_checkpoint(run_dir, step, sd, built.meta, opt, raw_sd=model.state_dict() if ema else None,
-                             keep=t.keep_checkpoints)
+                             keep=t.keep_checkpoints, device=device)
 
     try:
         for step in range(start, stop):
@@ -196,15 +202,17 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
             done = step + 1
             if bar is not None:
                 bar.update(1)
-            if done % t.log_every == 0 or done == stop:
+            # Validation runs on its own schedule (train.val_every), not only on log steps; its row is logged.
+            val_due = built.val_sampler is not None and rank == 0 and (
+                (t.val_every and done % t.val_every == 0) or done == stop)
+            if done % t.log_every == 0 or done == stop or val_due:
                 dt = time.perf_counter() - acc["t0"]
                 wait = stream.wait_s - acc["wait"]
                 row = {"loss": acc["loss"] / acc["n"], "lr": sched.get_last_lr()[0], "grad_norm": acc["gn"] / acc["n"],
                        "samples_per_s": acc["n"] * t.batch_size / dt, "data_wait_s": wait, "compute_s": dt - wait,
                        "data_wait_frac": wait / dt}
                 row.update({k: float(v) for k, v in out.items() if k != "loss" and torch.is_tensor(v) and v.numel() == 1})
-                if built.val_sampler is not None and rank == 0 and (
-                        (t.val_every and done % t.val_every == 0) or done == stop):
+                if val_due:
                     row["val_loss"] = _validate(model, built.val_sampler, cfg, device, autocast)
                 logger.log(done, row)
                 if bg is not None and (ev := bg.poll()) is not None:
