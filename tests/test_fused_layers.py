@@ -2,8 +2,9 @@
 
 Each fused layer group is checked against an fp32 PyTorch computation of the same math, forward and
 gradients of every input, for every combination of its options and on shapes that are not multiples
-of the vector width. Tolerances are bf16-sized: both sides see the same bf16 inputs, the fused side
-rounds its outputs to bf16 once.
+of the vector width, in both of the kernels' precisions. bf16 tolerances are bf16-sized: both sides see
+the same bf16 inputs, the fused side rounds its outputs to bf16 once. fp32 (the kernels' path on CPUs
+without native bf16) must agree with PyTorch's fp32 layers to fp32 rounding.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ from baku.models.resnet_film import FiLMResNet
 pytestmark = pytest.mark.skipif(kernels._compiler() is None, reason="no C compiler: the kernels cannot be built here")
 
 REL = 1.5e-2  # relative L2 error allowed; bf16 rounding gives ~2e-3, a wrong formula gives > 1e-1
+TOL = {torch.bfloat16: REL, torch.float32: 2e-5}  # fp32: summation order only (~1e-6 measured)
+DTYPES = [torch.bfloat16, torch.float32]
 
 
 def _cl(t: torch.Tensor) -> torch.Tensor:
@@ -52,18 +55,19 @@ def _enabled():
     kernels.set_enabled(True)
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("shape", [(3, 64, 12, 10), (2, 16, 5, 7), (2, 128, 4, 4)])
 @pytest.mark.parametrize("residual,film,relu", list(itertools.product([False, True], repeat=3)))
-def test_norm_act_matches_fp32(shape, residual, film, relu):
+def test_norm_act_matches_fp32(shape, residual, film, relu, dtype):
     torch.manual_seed(0)
     n, c = shape[:2]
-    x = _cl(torch.randn(shape) * 2 + 0.7).bfloat16().requires_grad_()
-    r = _cl(torch.randn(shape)).bfloat16().requires_grad_() if residual else None
+    x = _cl(torch.randn(shape) * 2 + 0.7).to(dtype).requires_grad_()
+    r = _cl(torch.randn(shape)).to(dtype).requires_grad_() if residual else None
     fb, fg = torch.randn(n, c, requires_grad=True), torch.randn(n, c, requires_grad=True)
     gn = _gn(c, 1)
     assert fused_applies(x, gn)
     y = norm_act(x, gn, r, relu, (fb, fg) if film else None)
-    assert y.dtype == torch.bfloat16 and y.is_contiguous(memory_format=torch.channels_last)
+    assert y.dtype == dtype and y.is_contiguous(memory_format=torch.channels_last)
     leaves = [x, gn.weight, gn.bias] + ([r] if residual else []) + ([fb, fg] if film else [])
     dy = torch.randn(y.shape)
     grads = torch.autograd.grad(y.float(), leaves, dy)
@@ -78,40 +82,44 @@ def test_norm_act_matches_fp32(shape, residual, film, relu):
     if film:
         z = z * (1 + ref[i + 1][:, :, None, None]) + ref[i][:, :, None, None]
     ref_grads = torch.autograd.grad(z, ref, dy)
-    assert _rel(y, z) < REL
+    assert _rel(y, z) < TOL[dtype]
     names = ["x", "weight", "bias"] + (["residual"] if residual else []) + (["beta", "gamma"] if film else [])
     for name, a, b in zip(names, grads, ref_grads):
-        assert _rel(a, b) < REL, name
+        assert _rel(a, b) < TOL[dtype], name
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("shape", [(3, 64, 16, 16), (2, 8, 9, 7), (1, 16, 2, 3)])
-def test_norm_pool_relu_matches_fp32(shape):
+def test_norm_pool_relu_matches_fp32(shape, dtype):
     torch.manual_seed(0)
-    x = _cl(torch.randn(shape) * 3 - 1).bfloat16().requires_grad_()
+    x = _cl(torch.randn(shape) * 3 - 1).to(dtype).requires_grad_()
+    assert fused_applies(x, _gn(shape[1], 2))
     gn = _gn(shape[1], 2)
     y = norm_pool_relu(x, gn)
     ref = [t.detach().float().requires_grad_() for t in (x, gn.weight, gn.bias)]
     z = F.relu(F.max_pool2d(F.group_norm(ref[0], 8, ref[1], ref[2]), 3, 2, 1))
-    assert y.shape == z.shape
-    assert _rel(y, z) < REL
+    assert y.shape == z.shape and y.dtype == dtype
+    assert _rel(y, z) < TOL[dtype]
     dy = torch.randn(y.shape)
     for name, a, b in zip(["x", "weight", "bias"], torch.autograd.grad(y.float(), [x, gn.weight, gn.bias], dy),
                           torch.autograd.grad(z, ref, dy)):
-        assert _rel(a, b) < REL, name
+        assert _rel(a, b) < TOL[dtype], name
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("shape", [(3, 256, 6, 6), (2, 10, 5, 7)])
-def test_spatial_expectation_matches_fp32(shape):
+def test_spatial_expectation_matches_fp32(shape, dtype):
     torch.manual_seed(0)
-    x = _cl(torch.randn(shape) * 4).bfloat16().requires_grad_()
+    x = _cl(torch.randn(shape) * 4).to(dtype).requires_grad_()
+    assert fused_applies(x, nn.GroupNorm(1, shape[1]))  # the kernel path is the one under test
     y = spatial_expectation(x)
     kernels.set_enabled(False)
     xr = x.detach().float().requires_grad_()
     z = spatial_expectation(xr)
     assert y.shape == z.shape == (shape[0], shape[1], 2) and y.dtype == torch.float32
-    torch.testing.assert_close(y, z, atol=2e-6, rtol=1e-5)  # both fp32 from the same bf16 logits
+    torch.testing.assert_close(y, z, atol=2e-6, rtol=1e-5)  # both fp32 from the same logits
     dy = torch.randn(y.shape)
-    assert _rel(torch.autograd.grad(y, [x], dy)[0], torch.autograd.grad(z, [xr], dy)[0]) < REL
+    assert _rel(torch.autograd.grad(y, [x], dy)[0], torch.autograd.grad(z, [xr], dy)[0]) < TOL[dtype]
 
 
 def test_sharp_softmax_and_large_logits_stay_finite():
@@ -146,6 +154,27 @@ def test_encoder_fused_as_accurate_as_pytorch_layers():
         assert fused <= 1.25 * pytorch + 5e-3, (k, fused, pytorch)
 
 
+def test_encoder_fp32_fused_matches_pytorch_layers():
+    """The whole FiLM ResNet in fp32 (the default on CPUs without native bf16): fused kernels against
+    PyTorch's fp32 layers, output and every parameter gradient, to fp32 rounding."""
+    torch.manual_seed(0)
+    enc = FiLMResNet(cond_dim=32, out_dim=64).to(memory_format=torch.channels_last)
+    img = _cl(torch.rand(4, 3, 48, 48))
+    cond = torch.randn(4, 32)
+    out = {}
+    for fused in (True, False):
+        kernels.set_enabled(fused)
+        enc.zero_grad()
+        y = enc(img, cond)
+        y.pow(2).sum().backward()
+        out[fused] = {"output": y.detach(), **{k: p.grad.clone() for k, p in enc.named_parameters()}}
+    for k, ref in out[False].items():
+        if ref.norm() < 1e-6:  # zero but for rounding (the keypoint conv's bias: a softmax ignores shifts)
+            assert out[True][k].norm() < 1e-6, k
+        else:
+            assert _rel(out[True][k], ref) < 1e-4, k
+
+
 def test_thread_split_is_exact(monkeypatch):
     """Images are split between threads (OpenMP, or Python threads where the library was built without
     it); each image is computed alone, so neither the split nor the threading changes a bit."""
@@ -167,7 +196,8 @@ def test_thread_split_is_exact(monkeypatch):
 def test_fallback_paths():
     x = _cl(torch.randn(2, 16, 4, 4)).bfloat16()
     gn = _gn(16, 0)
-    assert not fused_applies(x.float(), gn)  # fp32: PyTorch layers
+    assert fused_applies(x.float(), gn)  # fp32 has its own kernels
+    assert not fused_applies(x.double(), gn) and not fused_applies(x.half(), gn)  # other dtypes: PyTorch layers
     assert not fused_applies(x.contiguous(), gn)  # NCHW
     kernels.set_enabled(False)
     assert not fused_applies(x, gn)

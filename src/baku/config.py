@@ -50,6 +50,9 @@ class DataConfig:
     """Batches prepared ahead of the training step."""
     goal_k: int = 30
     """Intermediate-goal offset: the goal is the frame k steps ahead in the same demo (paper: 30 MW, 50 LIBERO)."""
+    goal_jitter: int = 30
+    """Intermediate goals in training: k + d steps ahead, d uniform in [-goal_jitter, goal_jitter), as the
+    reference (30 LIBERO / Meta-World, 9 xArm); evaluation uses k exactly. 0 = always k."""
 
 
 @dataclass
@@ -82,7 +85,8 @@ class ModelConfig:
     head_hidden: int = 256
     """Hidden width of the action head."""
     head_layers: int = 2
-    """Hidden layers of the MLP action head."""
+    """Hidden Linear-ReLU layers of the action heads (the reference: 2). GMM and BeT follow them with one
+    more Linear(head_hidden, head_hidden) without activation, as the reference's shared trunk does."""
     film: bool = True
     """FiLM-condition the image encoder on the instruction."""
     separate_encoders: bool = False
@@ -98,8 +102,9 @@ class ModelConfig:
     """GMM head at inference: mean of the most likely mode, a sample, or the mixture mean (the reference)."""
     bet_bins: int = 64
     """BeT head: k-means bins over training chunks."""
-    bet_kmeans_iters: int = 100
-    """BeT head: k-means iterations (batched, memory-bounded)."""
+    bet_kmeans_iters: int = 200
+    """BeT head: at most this many k-means iterations (the reference: 200; batched, memory-bounded, stops
+    early once no assignment changes)."""
     bet_offset_weight: float = 100.0
     """BeT head: weight of the offset regression loss."""
     bet_inference: Literal["sample", "argmax"] = "sample"
@@ -158,8 +163,10 @@ class TrainConfig:
     """Clip the global gradient norm to this value (0 = off)."""
     ema: float = 0.0
     """EMA decay of weights used by the policy (0 = off, e.g. 0.999)."""
-    precision: Literal["bf16", "fp32"] = "bf16"
-    """Autocast dtype for forward/backward (bf16: 2-3x faster on our CPUs)."""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    """Autocast dtype for forward/backward. 'auto': bf16 where the hardware has native bf16 (CUDA with
+    bf16; CPUs with avx512_bf16/amx_bf16, Arm with the bf16 feature), else fp32 (bf16 without native
+    support is ~2.5x slower); see ``baku.train.precision``. The run's config.json records the choice."""
     channels_last: bool = True
     """Run convolutions in channels-last memory format."""
     compile: bool = False
@@ -173,8 +180,9 @@ class TrainConfig:
     retain_memory: bool = True
     """CPU: keep freed memory in the process (glibc mallopt) so steps do not re-fault ~1 GB of pages."""
     fused_kernels: bool = True
-    """CPU bf16: run the encoder's GroupNorm/ReLU/max-pool/FiLM groups as compiled fused kernels
-    (``baku.kernels``; built on first use with the system C compiler, PyTorch layers if none)."""
+    """CPU: run the encoder's GroupNorm/ReLU/max-pool/FiLM groups as compiled fused kernels, in bf16 or
+    fp32 as the training runs (``baku.kernels``; built on first use with the system C compiler, PyTorch
+    layers if none)."""
     log_every: int = 50
     """Steps between log lines (JSONL + TensorBoard)."""
     save_every: int = 5000
@@ -240,7 +248,7 @@ PRESETS: dict[str, typing.Callable[[], Config]] = {
     "dmc": lambda: _preset(preset="dmc", suite="dmc", demos_per_task=500, data__obs="state", data__chunk=3,
                            train__steps=2_000_000, train__batch_size=128),
     "xarm": lambda: _preset(preset="xarm", suite="xarm", demos_per_task=15, model__image_size=128, data__chunk=20,
-                            train__steps=200_000, train__batch_size=64),
+                            data__goal_jitter=9, train__steps=200_000, train__batch_size=64),
     # Small and fast: the synthetic toy task used by tests and the offline demo.
     "tiny": lambda: _preset(preset="tiny", suite="synthetic", model__image_size=32, model__n_layer=2,
                             model__hidden_dim=64, model__repr_dim=64, model__head_hidden=64, model__dropout=0.0,
@@ -343,6 +351,7 @@ def validate(cfg: Config) -> None:
     checks = [
         (cfg.data.history >= 1, "data.history must be >= 1"),
         (cfg.data.chunk >= 1, "data.chunk must be >= 1"),
+        (cfg.data.goal_k >= 0 and cfg.data.goal_jitter >= 0, "data.goal_k and data.goal_jitter must be >= 0"),
         (0 <= cfg.data.val_fraction < 1, "data.val_fraction must be in [0, 1)"),
         (cfg.train.steps >= 1, "train.steps must be >= 1"),
         (cfg.train.batch_size >= 1, "train.batch_size must be >= 1"),

@@ -6,12 +6,16 @@ large feature map, and the spatial softmax. ``norm_act.c`` and ``spatial_softmax
 group in one or two passes per direction, one image at a time so that the passes hit L2 (see
 ``baku.models.fused_layers`` for what they replace; measurements in docs/performance.md).
 
-The C files are compiled with the system C compiler (``$CC``, else ``cc``/``gcc``) the first time
-they are needed (``-O2 -ftree-vectorize -march=native -fopenmp``, ~7 s here), into
-``$BAKU_KERNEL_CACHE`` (default ``~/.cache/baku/kernels``), keyed by a hash of the sources, the
-flags, the compiler and the CPU, and loaded with ctypes. No compiler, a failed build or
-``BAKU_KERNELS=0``: :func:`load` returns None once, with a warning saying why, and the model runs
-its plain PyTorch layers (same results to bf16 rounding, slower).
+Every kernel exists for bf16 (``*_bf16``, bf16 stored as uint16, converted in integer code: no
+avx512_bf16 instruction is needed, so the library builds and runs on any x86-64 or Arm CPU) and for
+fp32 (``*_f32``, the path on CPUs without native bf16, where training runs in fp32); arithmetic is fp32
+in both. The C files are compiled with the system C compiler (``$CC``, else ``cc``/``gcc``) the first
+time they are needed (``-O2 -ftree-vectorize -march=native -fopenmp``, ~7 s here, plus
+``$BAKU_KERNEL_CFLAGS``), into ``$BAKU_KERNEL_CACHE`` (default ``~/.cache/baku/kernels``), keyed by
+a hash of the sources, the flags, the compiler and the CPU, and loaded with ctypes once the folder's
+ownership and mode and the library's sha256 check out (``baku.kernels.cache``). No compiler, a failed
+build or ``BAKU_KERNELS=0``: :func:`load` returns None once, with a warning saying why, and the model
+runs its plain PyTorch layers (same results to rounding, slower).
 
 Threads: built with ``-fopenmp``, the library's loops run on torch's own OpenMP threads (its
 ``libgomp.so.1`` is the one torch loaded; two thread pools spinning on two cores would stall each
@@ -35,14 +39,17 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
 
+from baku.kernels import cache
+
 _DIR = Path(__file__).parent
 _SOURCES = [_DIR / "norm_act.c", _DIR / "spatial_softmax.c"]
-_HEADERS = [_DIR / "common.h"]
+_HEADERS = [_DIR / n for n in ("common.h", "instantiate.h", "norm_act_body.h", "spatial_softmax_body.h")]
 # -O2 with the vectorizer: as fast here as -O3 (108 ms of kernels per LIBERO step) and compiles in
 # ~7 s instead of ~13 (-O3 fully unrolls the 64/128-channel loops).
 _FLAGS = ["-O2", "-ftree-vectorize", "-fvect-cost-model=dynamic", "-march=native", "-mprefer-vector-width=512",
           "-fopenmp", "-fPIC", "-shared", "-fno-math-errno", "-std=c11"]
 _PORTABLE_FLAGS = ["-O2", "-ftree-vectorize", "-fPIC", "-shared", "-fno-math-errno", "-std=c11"]  # other compilers
+_X86_ONLY = {"-mprefer-vector-width=512"}  # gcc on aarch64 rejects it (and would fall back to no OpenMP)
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _tried = False
@@ -56,25 +63,22 @@ P = ctypes.c_void_p
 I64 = ctypes.c_int64
 INT = ctypes.c_int
 F32 = ctypes.c_float
-_SIGNATURES = {
+_KERNELS = {  # each exists as <name>_bf16 (bf16 tensors, stored as uint16) and <name>_f32
     "baku_gn_act_fwd": [P, P, P, P, P, P, P, P, P, I64, I64, I64, INT, INT, F32, INT],
     "baku_gn_act_bwd": [P, P, P, P, P, P, P, P, P, P, P, P, P, P, I64, I64, I64, INT, INT, INT],
     "baku_gn_pool_relu_fwd": [P, P, P, P, P, P, P, I64, I64, I64, I64, INT, INT, F32],
     "baku_gn_pool_relu_bwd": [P, P, P, P, P, P, P, P, P, P, I64, I64, I64, I64, INT, INT],
     "baku_spatial_softmax_fwd": [P, P, P, P, P, P, I64, I64, I64, INT],
     "baku_spatial_softmax_bwd": [P, P, P, P, P, P, P, P, I64, I64, I64, INT],
-    "baku_openmp": [],
 }
-
-
-_RETURNS_STATUS = {"baku_gn_pool_relu_bwd", "baku_openmp"}  # pool: 0 = ok, 1 = out of memory
+_SIGNATURES = {**{f"{k}_{t}": v for k, v in _KERNELS.items() for t in ("bf16", "f32")}, "baku_openmp": []}
+# 0 = ok, 1 = out of memory (pool backward's scratch image)
+_RETURNS_STATUS = {"baku_gn_pool_relu_bwd_bf16", "baku_gn_pool_relu_bwd_f32", "baku_openmp"}
 
 
 def cache_dir() -> Path:
-    if os.environ.get("BAKU_KERNEL_CACHE"):
-        return Path(os.environ["BAKU_KERNEL_CACHE"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "baku" / "kernels"
+    """The preferred cache folder (see ``baku.kernels.cache`` for where a build really goes)."""
+    return cache.default_dir()
 
 
 def _compiler() -> str | None:
@@ -86,25 +90,30 @@ def _compiler() -> str | None:
 
 def _cpu_key() -> str:
     try:  # -march=native: a library built for one CPU must not be loaded on another
-        flags = [ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith(("flags", "model name"))]
+        flags = [ln for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                 if ln.startswith(("flags", "Features", "model name"))]
         return "\n".join(flags[:2])
     except OSError:
         return platform.processor()
 
 
+def _flag_sets() -> list[list[str]]:
+    """Compiler flags to try, best first; ``$BAKU_KERNEL_CFLAGS`` is appended to each (e.g.
+    ``-mno-avx512bf16``: the kernels need no bf16 instructions, see common.h)."""
+    extra = os.environ.get("BAKU_KERNEL_CFLAGS", "").split()
+    best = [f for f in _FLAGS if platform.machine().lower() in ("x86_64", "amd64") or f not in _X86_ONLY]
+    return [best + extra, _PORTABLE_FLAGS + extra]
+
+
 def _build(cc: str) -> Path:
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
     text = [p.read_text() for p in _SOURCES + _HEADERS]
-    key = hashlib.sha256("\0".join([*text, " ".join(_FLAGS), version, _cpu_key(),
+    flag_sets = _flag_sets()
+    key = hashlib.sha256("\0".join([*text, " ".join(flag_sets[0]), version, _cpu_key(),
                                     platform.machine()]).encode()).hexdigest()[:16]
-    out = cache_dir() / f"baku_kernels-{key}.so"
-    if out.exists():
+    out = cache.library_dir() / f"baku_kernels-{key}.so"
+    if cache.verified(out):
         return out
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError:  # read-only home: a private temporary folder instead
-        out = Path(tempfile.gettempdir()) / f"baku-kernels-{os.getuid()}" / out.name
-        out.parent.mkdir(parents=True, exist_ok=True)
     # Build to a private name, then rename: concurrent ranks or an interrupted build never leave a
     # half-written library under the final name.
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
@@ -112,13 +121,13 @@ def _build(cc: str) -> Path:
     print(f"baku: compiling the fused CPU kernels into {out.parent} (once per machine, ~10 s)", file=sys.stderr,
           flush=True)
     try:
-        for flags in (_FLAGS, _PORTABLE_FLAGS):
+        for flags in flag_sets:
             proc = subprocess.run([cc, *flags, "-o", tmp, *map(str, _SOURCES), "-lm"], capture_output=True, text=True)
             if proc.returncode == 0:
                 break
         if proc.returncode != 0:
             raise RuntimeError(f"{cc} failed: {proc.stderr.strip()[-2000:]}")
-        os.replace(tmp, out)
+        cache.publish(Path(tmp), out)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

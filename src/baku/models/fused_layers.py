@@ -2,13 +2,13 @@
 stem's GN -> max-pool -> ReLU, and the spatial softmax's expectation.
 
 :func:`norm_act`, :func:`norm_pool_relu` and :func:`spatial_expectation` compute what their
-docstrings say with whichever code applies: the compiled kernels of ``baku.kernels`` for bf16
-channels-last tensors on CPU (training under autocast, or bf16 inference), plain PyTorch layers
-everywhere else (fp32, CUDA, no compiler, ``train.fused_kernels=false``).
+docstrings say with whichever code applies: the compiled kernels of ``baku.kernels`` for bf16 or
+fp32 channels-last tensors on CPU (training under bf16 autocast or in fp32, and inference), plain
+PyTorch layers everywhere else (NCHW, CUDA, no compiler, ``train.fused_kernels=false``).
 Parameters stay in the ``GroupNorm`` modules, so state dicts and checkpoints do not depend on which
-ran. Both codes compute in fp32 and round to bf16 where a bf16 tensor is stored; the fused one rounds
-once per layer group instead of once per layer, so the two agree to bf16 rounding (tested against an
-fp32 computation in ``tests/test_fused_layers.py``).
+ran. Both codes compute in fp32; in bf16 both round where a bf16 tensor is stored, the fused one once
+per layer group instead of once per layer, so the two agree to bf16 rounding; in fp32 they agree to
+fp32 rounding (both tested against PyTorch's fp32 layers in ``tests/test_fused_layers.py``).
 
 Why: on our 2-core Xeon the encoder's convolutions run near the bf16 peak while GroupNorm, ReLU,
 max-pool, FiLM and residual adds each make one or more passes over maps of up to 64 MiB; the fused
@@ -24,15 +24,17 @@ import torch.nn.functional as F
 from baku import kernels
 
 MAX_CHANNELS = 1024  # the kernels' per-channel scratch arrays
+_SUFFIX = {torch.bfloat16: "_bf16", torch.float32: "_f32"}  # the kernels' element types
 
 
 def _ptr(t: torch.Tensor | None) -> int | None:
     return None if t is None else t.data_ptr()
 
 
-def _launch(name: str, n: int, tensors: list[torch.Tensor | None], *sizes) -> None:
-    """Run kernel ``name(*tensor pointers, n0, n1, *sizes)`` over images [0, n), split across threads.
-    A kernel that returns nonzero ran out of memory for its scratch image."""
+def _launch(name: str, dtype: torch.dtype, n: int, tensors: list[torch.Tensor | None], *sizes) -> None:
+    """Run kernel ``name`` for activations of ``dtype``, ``(*tensor pointers, n0, n1, *sizes)``, over
+    images [0, n), split across threads. A kernel that returns nonzero ran out of memory for its scratch."""
+    name += _SUFFIX[dtype]
     fn = getattr(kernels.load(), name)
     ptrs = [_ptr(t) for t in tensors]
 
@@ -43,19 +45,19 @@ def _launch(name: str, n: int, tensors: list[torch.Tensor | None], *sizes) -> No
     kernels.parallel(call, n, torch.get_num_threads())
 
 
-def _cl(t: torch.Tensor) -> torch.Tensor:
-    return t.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+def _cl(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    return t.to(dtype).contiguous(memory_format=torch.channels_last)
 
 
 def _kernel_input(x: torch.Tensor) -> bool:
-    """True where the compiled kernels can read x: CPU, bf16, non-empty 4-d channels-last."""
-    return (x.device.type == "cpu" and x.dtype == torch.bfloat16 and x.dim() == 4 and x.numel() > 0
+    """True where the compiled kernels can read x: CPU, bf16 or fp32, non-empty 4-d channels-last."""
+    return (x.device.type == "cpu" and x.dtype in _SUFFIX and x.dim() == 4 and x.numel() > 0
             and x.shape[1] <= MAX_CHANNELS and x.is_contiguous(memory_format=torch.channels_last)
             and kernels.available())
 
 
 def fused_applies(x: torch.Tensor, norm: nn.GroupNorm) -> bool:
-    """True where the compiled kernels take this tensor: CPU, bf16, 4-d channels-last, affine GN."""
+    """True where the compiled kernels take this tensor: CPU, bf16 or fp32, 4-d channels-last, affine GN."""
     return norm.affine and x.dim() == 4 and x.shape[1] % norm.num_groups == 0 and _kernel_input(x)
 
 
@@ -66,7 +68,7 @@ class _NormAct(torch.autograd.Function):
         w32, b32 = weight.detach().float().contiguous(), bias.detach().float().contiguous()
         y = torch.empty_like(x, memory_format=torch.channels_last)
         mean, rstd = torch.empty(n, groups), torch.empty(n, groups)
-        _launch("baku_gn_act_fwd", n, [x, residual, w32, b32, film_scale, film_shift, y, mean, rstd],
+        _launch("baku_gn_act_fwd", x.dtype, n, [x, residual, w32, b32, film_scale, film_shift, y, mean, rstd],
                 h * w, c, groups, eps, int(relu))
         ctx.save_for_backward(x, residual, w32, b32, film_scale, mean, rstd)
         ctx.groups, ctx.relu = groups, relu
@@ -78,12 +80,13 @@ class _NormAct(torch.autograd.Function):
     def backward(ctx, dy):
         x, residual, w32, b32, film_scale, mean, rstd = ctx.saved_tensors
         n, c, h, w = x.shape
-        dy = _cl(dy)
+        dy = _cl(dy, x.dtype)
         dx = torch.empty_like(x, memory_format=torch.channels_last)
         dr = torch.empty_like(x, memory_format=torch.channels_last) if ctx.has_residual else None
         dw_p, db_p = torch.empty(n, c), torch.empty(n, c)
         dfs, dfb = (torch.empty(n, c), torch.empty(n, c)) if ctx.has_film else (None, None)
-        _launch("baku_gn_act_bwd", n, [dy, x, residual, w32, b32, film_scale, mean, rstd, dx, dr, dw_p, db_p, dfs, dfb],
+        _launch("baku_gn_act_bwd", x.dtype, n,
+                [dy, x, residual, w32, b32, film_scale, mean, rstd, dx, dr, dw_p, db_p, dfs, dfb],
                 h * w, c, ctx.groups, int(ctx.relu))
         dw, db = dw_p.sum(0).to(ctx.param_dtype), db_p.sum(0).to(ctx.param_dtype)
         return dx, dw, db, dr, dfs, dfb, None, None, None
@@ -98,7 +101,7 @@ class _NormPoolReLU(torch.autograd.Function):
         y = torch.empty(n, c, oh, ow, dtype=x.dtype, memory_format=torch.channels_last)
         idx = torch.empty(n, c, oh, ow, dtype=torch.uint8, memory_format=torch.channels_last)
         mean, rstd = torch.empty(n, groups), torch.empty(n, groups)
-        _launch("baku_gn_pool_relu_fwd", n, [x, w32, b32, y, idx, mean, rstd], h, w, c, groups, eps)
+        _launch("baku_gn_pool_relu_fwd", x.dtype, n, [x, w32, b32, y, idx, mean, rstd], h, w, c, groups, eps)
         ctx.save_for_backward(x, idx, w32, b32, mean, rstd)
         ctx.groups, ctx.param_dtype = groups, weight.dtype
         return y
@@ -107,10 +110,11 @@ class _NormPoolReLU(torch.autograd.Function):
     def backward(ctx, dy):
         x, idx, w32, b32, mean, rstd = ctx.saved_tensors
         n, c, h, w = x.shape
-        dy = _cl(dy)
+        dy = _cl(dy, x.dtype)
         dx = torch.empty_like(x, memory_format=torch.channels_last)
         dw_p, db_p = torch.empty(n, c), torch.empty(n, c)
-        _launch("baku_gn_pool_relu_bwd", n, [dy, x, idx, w32, b32, mean, rstd, dx, dw_p, db_p], h, w, c, ctx.groups)
+        _launch("baku_gn_pool_relu_bwd", x.dtype, n, [dy, x, idx, w32, b32, mean, rstd, dx, dw_p, db_p], h, w, c,
+                ctx.groups)
         return dx, dw_p.sum(0).to(ctx.param_dtype), db_p.sum(0).to(ctx.param_dtype), None, None
 
 
@@ -120,7 +124,7 @@ class _SpatialExpectation(torch.autograd.Function):
         n, k, h, w = x.shape
         out = torch.empty(n, k, 2)
         mx, inv = torch.empty(n, k), torch.empty(n, k)
-        _launch("baku_spatial_softmax_fwd", n, [x, gx, gy, out, mx, inv], h * w, k)
+        _launch("baku_spatial_softmax_fwd", x.dtype, n, [x, gx, gy, out, mx, inv], h * w, k)
         ctx.save_for_backward(x, gx, gy, out, mx, inv)
         return out
 
@@ -130,7 +134,7 @@ class _SpatialExpectation(torch.autograd.Function):
         n, k, h, w = x.shape
         dout = dout.float().contiguous()
         dx = torch.empty_like(x, memory_format=torch.channels_last)
-        _launch("baku_spatial_softmax_bwd", n, [dout, x, gx, gy, out, mx, inv, dx], h * w, k)
+        _launch("baku_spatial_softmax_bwd", x.dtype, n, [dout, x, gx, gy, out, mx, inv, dx], h * w, k)
         return dx, None, None
 
 
@@ -152,7 +156,7 @@ def norm_act(x: torch.Tensor, norm: nn.GroupNorm, residual: torch.Tensor | None 
     """``y = (1 + gamma) * act(norm(x) + residual) + beta``; x, residual [N, C, H, W]; film = (beta, gamma),
     each [N, C]; act = ReLU if ``relu``; returns [N, C, H, W]."""
     if fused_applies(x, norm) and (residual is None or residual.shape == x.shape):
-        res = None if residual is None else _cl(residual)
+        res = None if residual is None else _cl(residual, x.dtype)
         scale = shift = None
         if film is not None:
             scale = (1 + film[1].float()).contiguous()

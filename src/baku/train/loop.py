@@ -29,12 +29,17 @@ from baku.train.build import build, fingerprint
 from baku.train.loader import BatchStream
 from baku.train.logger import RunLogger
 from baku.train.memory import retain_freed_memory
+from baku.train.precision import resolve_precision
 
 
-def _dist_setup(device_pref: str) -> tuple[int, int, torch.device]:
+def _dist_setup(device_pref: str, batch_size: int) -> tuple[int, int, torch.device]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
+    if batch_size % world:  # before any collective: every rank stops here with the same message
+        raise ConfigError(f"train.batch_size={batch_size} is the global batch and must divide by the world size "
+                          f"{world} (each rank takes an equal shard); use a multiple of {world}, e.g. "
+                          f"train.batch_size={max(world, batch_size // world * world)}")
     use_cuda = torch.cuda.is_available() if device_pref == "auto" else device_pref.startswith("cuda")
     if use_cuda and not torch.cuda.is_available():
         raise RuntimeError("train.device=cuda but no CUDA device is available")
@@ -109,7 +114,7 @@ def _validate(model, sampler, cfg: Config, device, autocast) -> float:
 def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int | None = None) -> Path:
     """Train and return the run directory. ``resume``: a run directory to continue (its config is used).
     ``max_steps``: stop after this step (checkpointing) even if ``train.steps`` is larger (for tests/pausing)."""
-    rank, world, device = _dist_setup(cfg.train.device)
+    rank, world, device = _dist_setup(cfg.train.device, cfg.train.batch_size)
     if resume is not None:  # the caller passes the run's saved config (plus any overrides)
         run_dir = Path(resume)
         if not (run_dir / "config.json").exists():
@@ -122,7 +127,11 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     torch.set_num_threads(threads)
     if t.retain_memory and device.type == "cpu":
         retain_freed_memory()
-    kernels.set_enabled(t.fused_kernels)
+    chosen = resolve_precision(t.precision, device, t.fused_kernels)  # 'auto' -> bf16 or fp32 for this CPU/GPU
+    t.precision = chosen.precision  # what config.json records and autocast() reads
+    kernels.set_enabled(chosen.fused_kernels != "off")
+    if rank == 0:
+        print(chosen.log_line(), flush=True)
     rng.seed_all(t.seed)
     built = build(cfg)
     model = built.model.to(device)
