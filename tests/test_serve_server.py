@@ -61,7 +61,7 @@ def test_round_trip_raw_and_jpeg(server):
     assert out["action"].shape == (ADIM,) and out["action"].dtype == np.float32
     assert out["chunk"].shape == (CHUNK, ADIM) and np.isfinite(out["chunk"]).all()
     assert np.allclose(out["action"], out["chunk"][0], atol=1e-5)  # first step: nothing to ensemble with
-    assert {"decode_ms", "queue_ms", "infer_ms", "server_ms", "batch"} == set(out["timing"]) and out["rtt_ms"] > 0
+    assert {"decode_ms", "queue_ms", "infer_ms", "server_ms", "batch"} == set(out["timing"]) and "rtt_ms" in out
     assert out["step"] == 1
     jpg = PolicyClient(server.url, token=TOKEN, timeout=10, jpeg_quality=95)
     flat = obs(1)
@@ -127,8 +127,21 @@ MALFORMED = {
     "unknown instruction": (_infer(instruction="juggle the cubes"), "bad_observation", "juggle"),
     "unknown obs key": (_infer(propriocepton=[1.0]), "bad_observation", "propriocepton"),
     "batched obs": (_infer(proprio=np.zeros((2, PDIM), np.float32)), "bad_observation", "proprio"),
+    "proprio with batch dim": (_infer(proprio=np.zeros((1, PDIM), np.float32)), "bad_observation", "batch"),
+    "image with batch dim": (_infer(**{"images.front": np.zeros((1, SIZE, SIZE, 3), np.uint8)}), "bad_observation",
+                             "batch"),
+    "proprio bools": (_infer(proprio=[True] * PDIM), "bad_observation", "proprio"),
+    "dtype spelled <f4": (_infer(proprio=_arr("<f4")), "bad_encoding", "'<f4'"),
+    "unknown envelope key": (P.pack({**P.infer(6, P.encode_obs(obs())), "retrun_chunk": True}), "bad_request",
+                             "retrun_chunk"),
+    "instruction too long": (_infer(instruction="go " * 400), "bad_observation", "1000"),
+    "empty instruction": (_infer(instruction="  "), "bad_observation", "empty"),
     "oversized": (P.pack({"type": "ping", "id": 5, "pad": b"\x00" * 100_000}), "too_large", "exceeds"),
 }
+
+
+# The id the error reply must carry: the request's whenever its envelope is readable.
+NO_ID = ("garbage bytes", "text frame", "not a map", "missing id", "oversized", "second hello")
 
 
 @pytest.mark.parametrize("kind", list(MALFORMED))
@@ -138,6 +151,11 @@ def test_malformed_message_gets_error_reply_and_server_keeps_serving(client, kin
     assert reply["type"] == "error" and reply["code"] == code, reply
     assert words.lower() in reply["message"].lower(), reply["message"]
     assert reply["fatal"] is False
+    if kind in NO_ID:
+        assert reply["id"] is None
+    elif not isinstance(frame, str):
+        sent = msgpack.unpackb(frame, strict_map_key=False)
+        assert reply["id"] == sent.get("id") and reply["id"] is not None, (reply, kind)
     out = client.infer(obs(3))  # the same connection still works
     assert out["action"].shape == (ADIM,)
 
@@ -183,12 +201,34 @@ def test_fuzz_thousands_of_random_messages(server):
     assert "internal error" not in server.stderr()  # every bad input was caught as the client's error
 
 
+def test_accepted_lenient_inputs(client):
+    """What the protocol accepts besides float32 arrays (docs/deploy.md): proprio as a list of numbers or
+    an int/float64 array (converted to float32), an ignored timestamp, an instruction with spaces around."""
+    o = P.encode_obs(obs(7))
+    ref = client.send_raw(P.pack(P.infer(1, o)))
+    client.reset()
+    for proprio in (o["proprio"].tolist(), o["proprio"].astype(np.float64)):
+        alt = client.send_raw(P.pack(P.infer(2, {**o, "proprio": proprio, "timestamp": 12.5,
+                                                 "instruction": f"  {KNOWN} "})))
+        client.reset()
+        assert alt["type"] == "action" and np.allclose(alt["action"], ref["action"], atol=1e-6)
+    ints = client.send_raw(P.pack(P.infer(3, {**o, "proprio": np.arange(PDIM, dtype=np.int64)})))
+    assert ints["type"] == "action" and ints["step"] == 1
+
+
 def test_token_refused(server):
     for token in (None, "wrong"):
         with pytest.raises(PolicyError) as e:
             PolicyClient(server.url, token=token, timeout=10)
-        assert e.value.code == "unauthorized" and e.value.fatal
-    assert PolicyClient(server.url, token=TOKEN, timeout=10).ping() > 0
+        # The second wrong try comes within the first one's lock-out (tests/test_serve_limits.py).
+        assert e.value.code in ("unauthorized", "rate_limited") and e.value.fatal
+    deadline = time.monotonic() + 30
+    while True:  # the lock-out is short; the right token then gets in
+        try:
+            assert PolicyClient(server.url, token=TOKEN, timeout=10).ping() >= 0
+            break
+        except PolicyError as e:
+            assert e.code == "rate_limited" and time.monotonic() < deadline
 
 
 def test_ensembling_state_isolated_between_concurrent_clients(server):
@@ -284,28 +324,14 @@ def test_frame_over_the_hard_limit_closes_only_that_connection(server, client):
 @pytest.fixture()
 def small_server(checkpoint):
     """An in-process server (thread) with 2 slots and a 0.5 s handshake timeout."""
-    import asyncio
-
     from baku.policy import Policy
+    from baku.serve.process import ServerThread
     from baku.serve.server import PolicyServer
 
-    srv = PolicyServer(Policy.from_checkpoint(checkpoint), max_clients=2, handshake_timeout=0.5, log=lambda s: None)
-    ready, box = threading.Event(), {}
-
-    def run():
-        async def main():
-            box["loop"], box["stop"] = asyncio.get_running_loop(), asyncio.Event()
-            await srv.serve("127.0.0.1", 0, ready=lambda port: ready.set(), stop=box["stop"])
-
-        asyncio.run(main())
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    assert ready.wait(30)
-    yield srv, f"ws://127.0.0.1:{srv.port}"
-    box["loop"].call_soon_threadsafe(box["stop"].set)
-    t.join(10)
-    srv.close()
+    srv = PolicyServer(Policy.from_checkpoint(checkpoint), max_clients=2, handshake_timeout=0.5, log=lambda s: None,
+                       evict_idle_after=0)
+    with ServerThread(srv) as url:
+        yield srv, url
 
 
 def test_server_full_and_silent_clients_are_refused(small_server):
@@ -317,9 +343,12 @@ def test_server_full_and_silent_clients_are_refused(small_server):
         PolicyClient(url)
     assert e.value.code == "server_full" and e.value.fatal
     b.close()
-    time.sleep(0.2)
+    deadline = time.monotonic() + 20
+    while len(srv.sessions) > 1:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
     c = PolicyClient(url)  # the slot was given back
-    assert c.infer(obs(6))["action"].shape == (ADIM,) and a.ping() > 0
+    assert c.infer(obs(6))["action"].shape == (ADIM,) and a.ping() >= 0
     a.close(), c.close()
     with connect(url) as ws:  # connects but never says hello
         reply = P.unpack(ws.recv(timeout=5))

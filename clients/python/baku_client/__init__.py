@@ -7,6 +7,6 @@ from baku_client.client import PolicyClient, PolicyError, PolicyTimeout, PolicyU
 from baku_client.control import FixedRateLoop, LoopStats
 from baku_client.protocol import PROTOCOL_VERSION, ProtocolError
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 __all__ = ["PolicyClient", "PolicyError", "PolicyTimeout", "PolicyUnavailable", "FixedRateLoop", "LoopStats",
            "PROTOCOL_VERSION", "ProtocolError"]

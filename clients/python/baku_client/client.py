@@ -21,6 +21,7 @@ Typical use::
 from __future__ import annotations
 
 import inspect
+import ssl
 import time
 from typing import Any
 
@@ -34,6 +35,7 @@ from baku_client import protocol as P
 # route through an HTTP proxy from the environment by default, which a robot's LAN link must not do.
 _PARAMS = inspect.signature(connect).parameters
 _CONNECT_KW = {k: v for k, v in (("legacy", True), ("proxy", None)) if k in _PARAMS}
+_SSL_KW = "ssl" if "ssl" in _PARAMS else "ssl_context"  # websockets 13 spells it ssl_context
 
 
 class PolicyError(RuntimeError):
@@ -57,15 +59,24 @@ class PolicyClient:
 
     Not thread-safe: use one client per control loop (several robots = several clients).
 
-    url: ``ws://host:port``; token: the server's shared secret (``--token``) or None.
+    url: ``ws://host:port``, or ``wss://host:port`` for a server run with ``--tls-cert`` (use it
+    whenever a token crosses a network); token: the server's shared secret (``--token``) or None.
+    ca_file: PEM file of the CA (or the self-signed certificate) to trust for ``wss://``;
+    ssl_context: a client ``ssl.SSLContext`` instead (default: the system's trusted CAs).
     timeout: seconds to wait for each reply; connect_timeout: seconds to open a connection.
     jpeg_quality: compress camera frames as JPEG (needs Pillow) or None to send raw uint8.
     """
 
     def __init__(self, url: str, token: str | None = None, timeout: float = 2.0, connect_timeout: float = 5.0,
-                 jpeg_quality: int | None = None, max_message_bytes: int = 64 << 20, connect_now: bool = True):
+                 jpeg_quality: int | None = None, max_message_bytes: int = 64 << 20, connect_now: bool = True,
+                 ca_file: str | None = None, ssl_context: ssl.SSLContext | None = None):
         if not isinstance(url, str) or not url.startswith(("ws://", "wss://")):
-            raise ValueError(f"url must look like ws://host:port, got {url!r}")
+            raise ValueError(f"url must look like ws://host:port or wss://host:port, got {url!r}")
+        if (ca_file or ssl_context) and not url.startswith("wss://"):
+            raise ValueError(f"ca_file/ssl_context need a wss:// url, got {url!r}")
+        if ca_file and ssl_context:
+            raise ValueError("give ca_file or ssl_context, not both")
+        self.ssl_context = ssl.create_default_context(cafile=str(ca_file)) if ca_file else ssl_context
         self.url, self.token = url, token
         self.timeout, self.connect_timeout = float(timeout), float(connect_timeout)
         self.jpeg_quality = jpeg_quality
@@ -104,14 +115,15 @@ class PolicyClient:
         if wait > 0:
             time.sleep(wait)
         try:
+            tls = {_SSL_KW: self.ssl_context} if self.ssl_context is not None else {}
             ws = connect(self.url, open_timeout=self.connect_timeout, close_timeout=1.0,
-                         max_size=self.max_message_bytes, compression=None, **_CONNECT_KW)
-        except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as e:
+                         max_size=self.max_message_bytes, compression=None, **_CONNECT_KW, **tls)
+        except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as e:  # ssl.SSLError is an OSError
             self._last_failure = time.monotonic()
             raise PolicyUnavailable(f"cannot connect to {self.url}: {type(e).__name__}: {e}") from None
         self._ws = ws
         try:
-            reply = self._roundtrip(P.hello(self.token, client="baku-client/0.1"), expect="hello")
+            reply = self._roundtrip(P.hello(self.token, client="baku-client/0.2"), expect="hello")
         except BaseException:
             self.close()
             raise
@@ -177,6 +189,15 @@ class PolicyClient:
         self._next_id += 1
         return self._roundtrip(build(self._next_id), expect=expect, rid=self._next_id)
 
+    def _last_words(self) -> dict | None:
+        """The error the server sent just before it closed the connection (server_full, idle_timeout,
+        evicted, ...), if it is still in the receive buffer: it says why, the close alone does not."""
+        try:
+            reply = P.unpack(self._ws.recv(timeout=0))
+        except Exception:  # nothing buffered, or not a message: the caller reports the lost connection
+            return None
+        return reply if reply.get("type") == "error" else None
+
     def _roundtrip(self, msg: dict, expect: str, rid: int | None = None) -> dict:
         deadline = time.monotonic() + self.timeout
         try:
@@ -195,9 +216,11 @@ class PolicyClient:
             self._last_failure = time.monotonic()
             raise PolicyTimeout(f"no {expect!r} reply from {self.url} within {self.timeout:.2f} s") from None
         except (ConnectionClosed, OSError) as e:
+            reply = self._last_words()
             self.close()
             self._last_failure = time.monotonic()
-            raise PolicyUnavailable(f"connection to {self.url} lost: {type(e).__name__}: {e}") from None
+            if reply is None:
+                raise PolicyUnavailable(f"connection to {self.url} lost: {type(e).__name__}: {e}") from None
         if reply.get("type") == "error":
             if reply.get("fatal"):
                 self.close()

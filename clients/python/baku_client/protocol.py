@@ -1,10 +1,10 @@
-"""The baku policy-serving wire protocol, version 1: msgpack maps over binary websocket frames.
+"""The baku policy-serving wire protocol, version 2: msgpack maps over binary websocket frames.
 
 This file is the single source of truth for the schema: the server (``baku.serve``)
 imports it, and ``docs/deploy.md`` describes it for people writing clients in other
 languages. Nothing here ever uses pickle; every value is a msgpack primitive.
 
-Arrays travel as explicit maps (C order, little-endian)::
+Arrays travel as explicit maps (C order, little-endian; ``dtype`` spelled as in ``DTYPES``)::
 
     {"__ndarray__": 1, "dtype": "float32", "shape": [8], "data": <bytes>}
 
@@ -12,53 +12,81 @@ JPEG camera frames (optional, smaller on the wire) travel as::
 
     {"__jpeg__": 1, "data": <JPEG bytes>}
 
-Messages (client -> server)::
+Every message, both ways, is a map with a string ``type``. Client -> server (any other key is
+an error, so a typo such as ``retrun_chunk`` is caught)::
 
-    {"type": "hello", "version": 1, "token": str | None, "client": str}     first, once
+    {"type": "hello", "version": 2, "token": str | None, "client": str}     first, once
     {"type": "infer", "id": int, "obs": OBS, "return_chunk": bool}
     {"type": "reset", "id": int}                                          new episode
     {"type": "ping",  "id": int}
 
     OBS = {"images": {camera: uint8[H, W, 3] array | jpeg}, "proprio": float32[P],
-           "state": float32[S], "instruction": str}        (one robot per connection)
+           "state": float32[S], "instruction": str, "timestamp": any}  (one robot, no batch dim)
 
 Replies (server -> client)::
 
-    {"type": "hello", "version": 1, "session": str, "metadata": {...}, "max_message_bytes": int}
+    {"type": "hello", "version": 2, "session": str, "metadata": {...}, "max_message_bytes": int,
+     "limits": {...}}
     {"type": "action", "id": int, "action": float32[A], "chunk": float32[q, A] (if asked),
-     "step": int, "timing": {"decode_ms", "queue_ms", "infer_ms", "server_ms"}}
+     "step": int (1 for the first action after a reset), "timing": {...}}
     {"type": "reset", "id": int}
     {"type": "pong", "id": int}
     {"type": "error", "id": int | None, "code": str, "message": str, "fatal": bool}
 
-After a non-fatal error the connection stays usable; after a fatal one the server closes it.
+After a non-fatal error the connection stays usable and the session's state is as before
+the request; after a fatal one the server closes it.
+
+Version history: 1 accepted unknown envelope keys, batched ``[1, ...]`` observations and
+returned non-finite actions; 2 rejects all three and adds the codes ``busy``,
+``non_finite_output``, ``idle_timeout``, ``evicted`` and ``rate_limited``.
 """
 
 from __future__ import annotations
 
 import io
+import reprlib
 from typing import Any
 
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 ARRAY_TAG, JPEG_TAG = "__ndarray__", "__jpeg__"
 REQUEST_TYPES = ("hello", "infer", "reset", "ping")
 # Error codes a server may send; clients can branch on them.
 ERROR_CODES = ("bad_encoding", "bad_request", "bad_observation", "too_large", "not_ready", "unauthorized",
-               "version", "server_full", "internal")
-FATAL_CODES = ("unauthorized", "version", "server_full")
+               "version", "server_full", "internal", "busy", "non_finite_output", "idle_timeout", "evicted",
+               "rate_limited")
+FATAL_CODES = ("unauthorized", "version", "server_full", "idle_timeout", "evicted", "rate_limited")
+# The keys each request may carry; anything else is refused (typos must not be ignored silently).
+REQUEST_KEYS = {"hello": ("type", "version", "token", "client"), "infer": ("type", "id", "obs", "return_chunk"),
+                "reset": ("type", "id"), "ping": ("type", "id")}
+MAX_ECHO = 200           # offending values are echoed at most this long (a 5 MB 'type' gets a short reply)
+MAX_ERROR_MESSAGE = 600
+_REPR = reprlib.Repr()
+_REPR.maxstring = _REPR.maxother = MAX_ECHO
+_REPR.maxlist = _REPR.maxdict = _REPR.maxtuple = 8
+_REPR.maxlevel = 3
 # Only plain numeric dtypes cross the wire; object or structured dtypes could smuggle anything.
 DTYPES = ("bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64", "float16", "float32",
           "float64")
 MAX_NDIM = 8
 
 
+def short(value: Any, limit: int = MAX_ECHO) -> str:
+    """A repr of ``value`` at most about ``limit`` characters long, for error replies and log lines:
+    long strings, bytes and containers are cut (reprlib), and the cut is said."""
+    r = _REPR.repr(bytes(value[:limit]) if isinstance(value, (bytes, bytearray, memoryview)) else value)
+    if isinstance(value, (str, bytes, bytearray)) and len(value) > limit:
+        r += f" ({len(value)} {'chars' if isinstance(value, str) else 'bytes'})"
+    return r if len(r) <= 2 * limit else r[:limit] + "..."
+
+
 class ProtocolError(ValueError):
     """A message does not follow the schema. ``code`` is one of ERROR_CODES; str(e) names the problem."""
 
     def __init__(self, code: str, message: str, fatal: bool | None = None):
+        message = message if len(message) <= MAX_ERROR_MESSAGE else message[:MAX_ERROR_MESSAGE] + "... (cut)"
         super().__init__(message)
         self.code, self.message = code, message
         self.fatal = code in FATAL_CODES if fatal is None else fatal
@@ -89,10 +117,11 @@ def decode_array(d: dict) -> np.ndarray:
     """The array an ``encode_array`` map describes (a fresh writable copy); ProtocolError if malformed."""
     dtype, shape, data = d.get("dtype"), d.get("shape"), d.get("data")
     if not isinstance(dtype, str) or dtype not in DTYPES:
-        raise ProtocolError("bad_encoding", f"array dtype {dtype!r} is not one of {DTYPES}")
+        raise ProtocolError("bad_encoding", f"array dtype {short(dtype)} is not one of {DTYPES} (numpy names; "
+                                            "'<f4' or 'f4' are not accepted)")
     if (not isinstance(shape, (list, tuple)) or len(shape) > MAX_NDIM
             or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
-        raise ProtocolError("bad_encoding", f"array shape {shape!r} must be a list of at most {MAX_NDIM} "
+        raise ProtocolError("bad_encoding", f"array shape {short(shape)} must be a list of at most {MAX_NDIM} "
                                             "non-negative integers")
     if not isinstance(data, (bytes, bytearray)):
         raise ProtocolError("bad_encoding", f"array data must be bytes, got {type(data).__name__}")
@@ -204,21 +233,39 @@ def check_request(msg: dict) -> str:
     """Validate the envelope of a client message; returns its type."""
     kind = msg.get("type")
     if kind not in REQUEST_TYPES:
-        raise ProtocolError("bad_request", f"key 'type' is {kind!r}; expected one of {list(REQUEST_TYPES)}")
+        raise ProtocolError("bad_request", f"key 'type' is {short(kind)}; every message is a map whose 'type' is "
+                                           f"one of {list(REQUEST_TYPES)}")
     if kind != "hello" and request_id(msg) is None:
         raise ProtocolError("bad_request", f"a {kind!r} message needs an integer key 'id'")
+    unknown = sorted((k for k in msg if k not in REQUEST_KEYS[kind]), key=str)
+    if unknown:
+        raise ProtocolError("bad_request", f"key {short(unknown[0])} is not part of a {kind!r} message (keys: "
+                                           f"{list(REQUEST_KEYS[kind])})")
     if kind == "hello":
         if msg.get("version") != PROTOCOL_VERSION:
-            raise ProtocolError("version", f"protocol version {msg.get('version')!r} is not supported; this "
+            raise ProtocolError("version", f"protocol version {short(msg.get('version'))} is not supported; this "
                                            f"server speaks version {PROTOCOL_VERSION}")
-        if msg.get("token") is not None and not isinstance(msg.get("token"), str):
-            raise ProtocolError("bad_request", "key 'token' must be a string or nil")
+        for key in ("token", "client"):
+            if msg.get(key) is not None and not isinstance(msg.get(key), str):
+                raise ProtocolError("bad_request", f"key {key!r} must be a string or nil")
     if kind == "infer":
         if not isinstance(msg.get("obs"), dict):
             raise ProtocolError("bad_request", "an 'infer' message needs a map 'obs' (images, proprio, instruction)")
         if not isinstance(msg.get("return_chunk", False), bool):
             raise ProtocolError("bad_request", "key 'return_chunk' must be a boolean")
     return kind
+
+
+def peek_id(data: Any) -> int | None:
+    """The request id of a message that failed to decode (a corrupt array, say), when its envelope can
+    still be read; None otherwise. Only called on the error path, on frames already within the size limit."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        return None
+    try:
+        msg = msgpack.unpackb(data, raw=False, strict_map_key=False, use_list=True)
+    except Exception:
+        return None
+    return request_id(msg) if isinstance(msg, dict) else None
 
 
 # --- builders (both sides use them, so the field names live only here) --------------------------
@@ -255,4 +302,6 @@ def ping(rid: int) -> dict:
 
 def error(code: str, message: str, rid: int | None = None, fatal: bool | None = None) -> dict:
     fatal = code in FATAL_CODES if fatal is None else fatal
+    if len(message) > MAX_ERROR_MESSAGE:
+        message = message[:MAX_ERROR_MESSAGE] + "... (cut)"
     return {"type": "error", "id": rid, "code": code, "message": message, "fatal": bool(fatal)}

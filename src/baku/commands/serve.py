@@ -1,10 +1,11 @@
 """``baku serve CHECKPOINT``: serve a trained policy to robots over websockets (msgpack, never pickle).
 
     baku serve runs/xarm/checkpoints/latest                     # 127.0.0.1:8765, no token
-    baku serve RUN --host 0.0.0.0 --port 9000 --token-file ~/.baku-token
+    baku serve RUN --host 0.0.0.0 --port 9000 --token-file ~/.baku-token --tls-cert cert.pem --tls-key key.pem
 
-Prints ``listening on ws://HOST:PORT`` once ready (``--port 0`` picks a free port). The token
-may also come from the environment variable BAKU_SERVE_TOKEN (so it is not visible in ``ps``).
+Prints ``listening on ws://HOST:PORT`` (``wss://`` with TLS) once ready (``--port 0`` picks a
+free port). The token may also come from the environment variable BAKU_SERVE_TOKEN (so it is
+not visible in ``ps``).
 """
 
 from __future__ import annotations
@@ -25,8 +26,24 @@ def add_parser(sub) -> None:
     p.add_argument("--port", type=int, default=8765, help="TCP port (0 = any free port; default 8765)")
     p.add_argument("--token", help="shared secret clients must send (default: $BAKU_SERVE_TOKEN, else none)")
     p.add_argument("--token-file", help="read the shared secret from this file")
-    p.add_argument("--max-message-mb", type=float, default=16.0, help="largest request accepted (default 16 MiB)")
+    p.add_argument("--tls-cert", help="serve TLS (wss://) with this PEM certificate (chain); needs --tls-key")
+    p.add_argument("--tls-key", help="the PEM private key of --tls-cert")
+    p.add_argument("--max-message-mb", type=float, default=0.0,
+                   help="largest request accepted (default 0 = derived from the policy: twice its raw observation "
+                        "plus 64 KiB, at least 0.25 MiB)")
     p.add_argument("--max-clients", type=int, default=64, help="concurrent sessions (default 64)")
+    p.add_argument("--max-pending", type=int, default=16,
+                   help="connections that have not said hello yet (default 16; more are refused)")
+    p.add_argument("--idle-timeout", type=float, default=300.0,
+                   help="close a session silent for this many seconds (default 300)")
+    p.add_argument("--evict-idle-after", type=float, default=30.0,
+                   help="when full, a new client takes the slot of a session silent this long (default 30 s; "
+                        "0 = never, refuse the new client)")
+    p.add_argument("--instruction-cache", type=int, default=32,
+                   help="new (untrained) instructions whose embeddings are kept, least recently used dropped "
+                        "(default 32)")
+    p.add_argument("--max-instruction-chars", type=int, default=1000,
+                   help="longest instruction accepted (default 1000 characters)")
     p.add_argument("--device", default="cpu", help="torch device for inference (cpu, cuda)")
     p.add_argument("--threads", type=int, default=0, help="torch compute threads (0 = torch's default)")
     p.add_argument("--max-batch", type=int, default=32,
@@ -55,6 +72,23 @@ def _token(args) -> str | None:
     return args.token or os.environ.get("BAKU_SERVE_TOKEN") or None
 
 
+def _tls(args):
+    """The server-side SSLContext of --tls-cert/--tls-key, or None."""
+    if not args.tls_cert and not args.tls_key:
+        return None
+    if not (args.tls_cert and args.tls_key):
+        raise UserError("give both --tls-cert and --tls-key")
+    import ssl
+
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+    try:
+        ctx.load_cert_chain(Path(args.tls_cert).expanduser(), Path(args.tls_key).expanduser())
+    except (OSError, ssl.SSLError) as e:
+        raise UserError(f"--tls-cert {args.tls_cert} / --tls-key {args.tls_key}: {e}") from None
+    return ctx
+
+
 def _is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
@@ -67,9 +101,14 @@ def _is_loopback(host: str) -> bool:
 def run(args) -> int:
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port {args.port} is not a TCP port (0-65535)")
-    if args.max_message_mb <= 0 or args.max_clients < 1 or args.max_batch < 1:
-        raise UserError("--max-message-mb must be > 0, --max-clients and --max-batch >= 1")
+    if args.max_message_mb < 0 or args.max_clients < 1 or args.max_batch < 1 or args.max_pending < 1:
+        raise UserError("--max-message-mb must be >= 0, --max-clients, --max-pending and --max-batch >= 1")
+    if args.idle_timeout <= 0 or args.evict_idle_after < 0 or args.instruction_cache < 0 \
+            or args.max_instruction_chars < 1:
+        raise UserError("--idle-timeout must be > 0, --evict-idle-after and --instruction-cache >= 0, "
+                        "--max-instruction-chars >= 1")
     token = _token(args)
+    tls = _tls(args)
     import torch
 
     from baku.policy import Policy
@@ -83,18 +122,25 @@ def run(args) -> int:
     policy = Policy.from_checkpoint(args.checkpoint, device=args.device, **kw)
     d = policy.describe()
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-    server = PolicyServer(policy, token=token, max_message_bytes=int(args.max_message_mb * (1 << 20)),
+    server = PolicyServer(policy, token=token, max_message_bytes=int(args.max_message_mb * (1 << 20)) or None,
                           max_clients=args.max_clients, log=log, precision=args.precision,
-                          max_batch=args.max_batch)
+                          max_batch=args.max_batch, max_pending=args.max_pending, idle_timeout=args.idle_timeout,
+                          evict_idle_after=args.evict_idle_after, instruction_cache=args.instruction_cache,
+                          max_instruction_chars=args.max_instruction_chars, ssl_context=tls)
     if not _is_loopback(args.host) and token is None:
         print(f"baku serve: warning: listening on {args.host} without a token; anyone who can reach this port "
               "can drive your robot's policy (use --token-file)", file=sys.stderr)
+    elif not _is_loopback(args.host) and tls is None:
+        print(f"baku serve: warning: listening on {args.host} without TLS; the token crosses the network in "
+              "clear (use --tls-cert/--tls-key, or a tunnel)", file=sys.stderr)
 
     def ready(port: int) -> None:
         print(f"policy {policy.meta.get('path')} (step {d['step']}): cameras {d['cameras']} "
               f"{d['image_size']}px, proprio {d['proprio_dim']}, action {d['action_dim']}, chunk {d['chunk']}, "
               f"{d['control_hz'] or '?'} Hz, {len(d['instructions'])} instructions", flush=True)
-        print(f"listening on ws://{args.host}:{port}" + (" (token required)" if token else ""), flush=True)
+        scheme = "wss" if tls else "ws"
+        print(f"listening on {scheme}://{args.host}:{port}" + (" (token required)" if token else "")
+              + f"; max message {server.max_message_bytes / (1 << 20):.2f} MiB", flush=True)
 
     try:
         server.run(args.host, args.port, ready=ready)

@@ -49,12 +49,14 @@ def _load():
     return _model
 
 
-def embed(texts: list[str]) -> np.ndarray:
-    """float32[len(texts), 384] unit-norm embeddings (cached per distinct string)."""
+def embed(texts: list[str], cache: bool = True) -> np.ndarray:
+    """float32[len(texts), 384] unit-norm embeddings (cached per distinct string unless ``cache=False``:
+    ``baku serve`` keeps its own bounded cache of the strings clients send)."""
     import torch
 
     with _lock:
         todo = [t for t in dict.fromkeys(texts) if t not in _cache]
+        fresh: dict[str, np.ndarray] = {}
         if todo:
             tok, model = _load()
             with torch.inference_mode():
@@ -63,6 +65,9 @@ def embed(texts: list[str]) -> np.ndarray:
                 m = enc["attention_mask"].unsqueeze(-1).float()
                 vec = (out * m).sum(1) / m.sum(1).clamp_min(1e-9)
                 vec = torch.nn.functional.normalize(vec, dim=-1).numpy().astype(np.float32)
+            store = _cache if cache else fresh
             for t, v in zip(todo, vec):
-                _cache[t] = v
-        return np.stack([_cache[t] for t in texts]) if texts else np.zeros((0, TEXT_DIM), np.float32)
+                store[t] = v
+        if not texts:
+            return np.zeros((0, TEXT_DIM), np.float32)
+        return np.stack([_cache[t] if t in _cache else fresh[t] for t in texts])

@@ -8,6 +8,16 @@ calls ``policy.act(stacked_obs, env_ids=slots)`` once: with N robots the server 
 batched forward instead of N sequential ones, which cuts the per-call overhead (kernel
 launches, Python, small-GEMM inefficiency) that dominates small models. A lone robot
 never waits for company: a request starts as soon as the thread is idle.
+
+Two guarantees the server relies on:
+- **Instructions arrive embedded.** ``submit(..., embedding=...)`` carries the instruction's
+  embedding (the server's bounded ``InstructionTable`` computed it off this thread), so the
+  policy's own embed-and-cache-forever path never runs here and the inference thread never
+  waits for the text encoder.
+- **A non-finite result changes nothing.** A finite but extreme input (proprio 1e30) can give
+  NaN actions; the slot's ensembling buffer, chunk executor and history are copied before the
+  forward and restored for every row whose chunk or action is not finite, and that request
+  fails with ``non_finite_output``; the next request sees the state as it was before.
 """
 
 from __future__ import annotations
@@ -38,6 +48,9 @@ class BatchedPolicy:
         self._wake = threading.Condition(self._lock)
         self._stop = False
         self.batches: list[int] = []  # sizes of the batches run (for stats and tests)
+        self._policy_embed = policy.embed_instructions  # used only for requests that carry no embedding
+        self._batch_emb: dict[str, np.ndarray] = {}
+        policy.embed_instructions = self._embeddings  # see the module docstring
         self._thread = threading.Thread(target=self._run, name="baku-infer", daemon=True)
         self._thread.start()
 
@@ -61,10 +74,13 @@ class BatchedPolicy:
             self.policy.reset(env_ids=[slot])
 
     # --- requests --------------------------------------------------------------------------
-    def submit(self, slot: int, obs: dict, return_chunk: bool = False) -> Future:
-        """obs: one robot's observation with batch dimension 1 (as Session.decode makes it).
+    def submit(self, slot: int, obs: dict, return_chunk: bool = False, embedding: np.ndarray | None = None) -> Future:
+        """obs: one robot's observation with batch dimension 1 (as Session.decode makes it); embedding:
+        float32[D] of ``obs["instruction"]`` (the server always passes it).
         The future resolves to (action float32[A], chunk float32[q, A] or None, start time, batch size)."""
         fut: Future = Future()
+        if embedding is not None:
+            obs = {**obs, "_embedding": np.asarray(embedding, np.float32)}
         with self._wake:
             self._queue.append((slot, obs, return_chunk, fut))
             self._wake.notify()
@@ -89,21 +105,46 @@ class BatchedPolicy:
                 batch, self._queue = self._queue[:self.max_batch], self._queue[self.max_batch:]
             t0 = time.perf_counter()
             try:
-                actions, chunks = self._act(batch)
+                results = self._act(batch)
             except Exception:  # one bad observation must not fail the others: run them one by one
+                results = []
                 for item in batch:
                     try:
-                        a, c = self._act([item])
-                        item[3].set_result((a[0], None if c is None else c[0], t0, 1))
+                        results.append(self._act([item])[0])
                     except Exception as e:  # noqa: PERF203
-                        item[3].set_exception(e)
-                continue
-            self.batches.append(len(batch))
-            for j, (_, _, want_chunk, fut) in enumerate(batch):
-                fut.set_result((actions[j], chunks[j] if (want_chunk and chunks is not None) else None, t0,
-                                len(batch)))
+                        results.append(e)
+                n = 1
+            else:
+                n = len(batch)
+                self.batches.append(n)
+            for (_, _, want_chunk, fut), r in zip(batch, results):
+                if isinstance(r, Exception):
+                    fut.set_exception(r)
+                else:
+                    fut.set_result((r[0], r[1] if want_chunk else None, t0, n))
 
-    def _act(self, batch) -> tuple[np.ndarray, np.ndarray | None]:
+    def _embeddings(self, texts: list[str]) -> np.ndarray:
+        """Policy.embed_instructions while a batch runs: the embeddings its requests carried."""
+        if all(t in self._batch_emb for t in texts):
+            return np.stack([self._batch_emb[t] for t in texts])
+        return self._policy_embed(texts)
+
+    # --- per-slot state, so that a request whose result is not finite leaves no trace -----------
+    def _snapshot(self, slot: int) -> tuple:
+        p = self.policy
+        e, x = p._ens, p._exec
+        return (e.buf[slot].copy(), e.slot_step[slot].copy(), e.valid[slot].copy(), e.t[slot].copy(),
+                x.buf[slot].copy(), x.pos[slot].copy(), list(p._hist[slot]))
+
+    def _restore(self, slot: int, snap: tuple) -> None:
+        p = self.policy
+        e, x = p._ens, p._exec
+        e.buf[slot], e.slot_step[slot], e.valid[slot], e.t[slot], x.buf[slot], x.pos[slot], hist = snap
+        p._hist[slot].clear()
+        p._hist[slot].extend(hist)
+
+    def _act(self, batch) -> list:
+        """Run one batch; per request (action float32[A], chunk float32[q, A] | None) or the exception."""
         obs = [b[1] for b in batch]
         stacked: dict = {}
         if "images" in obs[0]:
@@ -119,11 +160,36 @@ class BatchedPolicy:
         dev = str(self.policy.device).split(":")[0]
         ctx = torch.autocast(dev, dtype=torch.bfloat16) if self.precision == "bf16" else contextlib.nullcontext()
         with self._compute, ctx:
+            snaps = [self._snapshot(int(s)) for s in slots]
+            self._batch_emb = {o["instruction"].strip(): o["_embedding"] for o in obs
+                               if "_embedding" in o and isinstance(o.get("instruction"), str)}
             try:
-                actions = self.policy.act(stacked, env_ids=slots)
-            except ObservationError as e:
-                raise ProtocolError("bad_observation", str(e)) from None
+                actions = np.asarray(self.policy.act(stacked, env_ids=slots), np.float32)
+            except Exception as e:  # whatever failed, the slots are as before (the rows are retried alone)
+                for s, snap in zip(slots, snaps):
+                    self._restore(int(s), snap)
+                if isinstance(e, ObservationError):
+                    raise ProtocolError("bad_observation", str(e)) from None
+                raise
+            finally:
+                self._batch_emb = {}
             chunk = self.policy.last_chunk
-        # In open-loop mode only the slots that re-planned have a chunk; the rows then do not map 1:1.
-        chunks = chunk if chunk is not None and len(chunk) == len(batch) and self.policy.mode != "open_loop" else None
-        return np.asarray(actions, np.float32), None if chunks is None else np.asarray(chunks, np.float32)
+            # In open-loop mode only the slots that re-planned have a chunk; the rows then do not map 1:1.
+            rows = chunk is not None and len(chunk) == len(batch) and self.policy.mode != "open_loop"
+            chunks = np.asarray(chunk, np.float32) if rows else None
+            ok = np.isfinite(actions).all(axis=1)
+            if chunks is not None:
+                ok &= np.isfinite(chunks).all(axis=(1, 2))
+            elif chunk is not None and not np.isfinite(chunk).all():
+                ok[:] = False  # open loop: cannot tell which re-planned row it was; fail the batch's rows
+            for j in np.flatnonzero(~ok):
+                self._restore(int(slots[j]), snaps[j])
+        out: list = []
+        for j in range(len(batch)):
+            if ok[j]:
+                out.append((actions[j], None if chunks is None else chunks[j]))
+            else:
+                out.append(ProtocolError("non_finite_output", "the policy's action for this observation is not "
+                                         "finite (an input far outside the training range?); the session's state is "
+                                         "unchanged"))
+        return out

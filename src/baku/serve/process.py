@@ -1,4 +1,4 @@
-"""Run ``baku serve`` in a child process and wait until it listens (tests, benchmarks, demos).
+"""Run ``baku serve`` in a child process (or a PolicyServer in a thread) until it listens (tests, benchmarks).
 
     with ServerProcess(checkpoint, "--token", "s3cret") as srv:
         client = PolicyClient(srv.url, token="s3cret")
@@ -17,7 +17,7 @@ import tempfile
 import threading
 import time
 
-_LISTEN = re.compile(r"listening on ws://([^\s:]+):(\d+)")
+_LISTEN = re.compile(r"listening on (wss?)://([^\s:]+):(\d+)")
 
 
 class ServerProcess:
@@ -43,8 +43,9 @@ class ServerProcess:
                 self.stdout_lines.append(line.rstrip())
                 m = _LISTEN.search(line)
                 if m and not found.is_set():
-                    self.port = int(m.group(2))
-                    self.url = f"ws://127.0.0.1:{self.port}"
+                    self.port = int(m.group(3))
+                    # TLS: "localhost", the name a test certificate is made for; plain: the loopback address.
+                    self.url = f"wss://localhost:{self.port}" if m.group(1) == "wss" else f"ws://127.0.0.1:{self.port}"
                     found.set()
 
         threading.Thread(target=read, daemon=True).start()
@@ -81,3 +82,53 @@ class ServerProcess:
             os.unlink(self._err.name)
         except OSError:
             pass
+
+
+class ServerThread:
+    """A ``PolicyServer`` serving from a thread of this process (tests that need to reach inside it).
+
+        with ServerThread(PolicyServer(policy, ...)) as url:   # ws://127.0.0.1:PORT
+            ...
+    """
+
+    def __init__(self, server, host: str = "127.0.0.1", start_timeout: float = 30.0):
+        self.server, self.host, self.start_timeout = server, host, start_timeout
+        self._loop = self._stop = self._thread = None
+        self.url = ""
+
+    def __enter__(self) -> str:
+        import asyncio
+
+        ready = threading.Event()
+
+        def run():
+            async def main():
+                self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+                await self.server.serve(self.host, 0, ready=lambda port: ready.set(), stop=self._stop)
+
+            asyncio.run(main())
+
+        self._thread = threading.Thread(target=run, name="baku-serve-test", daemon=True)
+        self._thread.start()
+        if not ready.wait(self.start_timeout):
+            raise RuntimeError("the in-process server did not start")
+        scheme = "wss" if self.server.ssl_context is not None else "ws"
+        host = "localhost" if scheme == "wss" else self.host
+        self.url = f"{scheme}://{host}:{self.server.port}"
+        return self.url
+
+    def call(self, fn, *args):
+        """Run fn(*args) on the server's event loop and return its result (to inspect state safely)."""
+        import asyncio
+
+        async def wrap():
+            return fn(*args)
+
+        return asyncio.run_coroutine_threadsafe(wrap(), self._loop).result(10)
+
+    def __exit__(self, *exc) -> None:
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        if self._thread is not None:
+            self._thread.join(10)
+        self.server.close()

@@ -24,10 +24,10 @@ except ImportError:  # a source checkout without the client installed
 
 from baku_client.protocol import (  # noqa: E402  (re-exported names)
     ERROR_CODES, FATAL_CODES, PROTOCOL_VERSION, JpegImage, ProtocolError, check_request, decode_array, decode_jpeg,
-    encode_array, encode_jpeg, encode_obs, error, hello, infer, pack, ping, request_id, reset, unpack,
+    encode_array, encode_jpeg, encode_obs, error, hello, infer, pack, peek_id, ping, request_id, reset, short, unpack,
 )
 
 __all__ = ["ERROR_CODES", "FATAL_CODES", "PROTOCOL_VERSION", "JpegImage", "ProtocolError", "check_request",
            "decode_array", "decode_jpeg", "encode_array", "encode_jpeg", "encode_obs", "error", "hello", "infer",
-           "pack", "ping", "request_id", "reset", "unpack"]
+           "pack", "peek_id", "ping", "request_id", "reset", "short", "unpack"]
 module = _p

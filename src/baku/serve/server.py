@@ -8,62 +8,104 @@ Design choices (and why):
   reading, writing and answering pings/errors for every client.
 - **Decoding in a separate small pool**, so JPEG decompression of one client overlaps
   another client's forward pass (Pillow and msgpack release the GIL for the heavy part).
+- **New instructions on their own worker** (``InstructionTable``): bounded LRU, bounded
+  queue (``busy`` when full), so one client's new strings never delay another robot.
 - **Errors are replies, not disconnects.** Every malformed message gets
-  ``{"type": "error", "code", "message"}`` naming the problem and the connection stays
-  open; only a bad token, a wrong protocol version or a full server are fatal.
-- **Two size limits.** ``max_message_bytes`` is enforced here with an error reply; the
-  websocket layer's own limit is 4x that, above which the frame is not even buffered and
-  the connection is closed with code 1009 (the only way to bound memory).
-- **Binds 127.0.0.1 by default**: exposing a robot policy is opt-in (``host``), and a
-  shared-secret token (compared in constant time) can be required in the hello.
+  ``{"type": "error", "code", "message"}`` naming the problem (offending values cut to 200
+  characters) and the connection stays open; fatal codes (``protocol.FATAL_CODES``) close it.
+- **Everything is bounded.** Sessions (``max_clients``), connections still waiting for their
+  hello (``max_pending``, each with ``handshake_timeout``), frames buffered per connection
+  (``max_queue=1``; one request in flight per connection), frame size (2x
+  ``max_message_bytes``, above which the websocket layer closes the connection with 1009),
+  idle sessions (``idle_timeout``; and, when the server is full, a new client takes the slot of
+  a session idle for ``evict_idle_after`` seconds), wrong-token tries (``AuthLimiter``).
+  Memory is then at most about (max_clients + max_pending) x 3 frames, plus the LRU.
+- **Binds 127.0.0.1 by default**: exposing a robot policy is opt-in (``host``); a shared-secret
+  token (compared in constant time) can be required in the hello, and ``ssl_context`` (TLS,
+  ``wss://``) keeps it from crossing a network in clear.
 """
 
 from __future__ import annotations
 
 import asyncio
 import hmac
+import ssl
 import sys
 import time
 import traceback
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
+import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
-from baku.policy import ObservationError, Policy
+from baku.policy import Policy
 from baku.serve import protocol as P
 from baku.serve.batcher import BatchedPolicy
+from baku.serve.guard import AuthLimiter, message_limit
+from baku.serve.instructions import InstructionTable, embed_uncached
 from baku.serve.session import Session
 
-SERVER_NAME = "baku-serve/0.1"
+SERVER_NAME = "baku-serve/0.2"
+MAX_LOG_LINE = 4000
 
 
 class PolicyServer:
     """policy: the loaded Policy (every session gets a slot of it; nobody else should use it).
 
     token: shared secret every hello must carry (None = no authentication).
-    max_message_bytes: largest request accepted (error reply above it).
-    max_clients: concurrent sessions; more are refused with a fatal ``server_full`` error.
-    handshake_timeout: seconds a new connection has to send its hello.
+    max_message_bytes: largest request accepted (error reply above it); None = derived from the
+    policy's inputs (``guard.message_limit``).
+    max_clients: concurrent sessions; max_pending: connections that have not said hello yet.
+    handshake_timeout / idle_timeout: seconds a connection may stay silent before / after its hello.
+    evict_idle_after: when full, a new client takes the slot of the longest-idle session if it has
+    been silent this long (0 = never evict; the new client gets ``server_full``).
+    instruction_cache / max_instruction_chars / embed_queue: see ``InstructionTable``;
+    embed_fn: the text encoder (default MiniLM when the policy accepts new instructions).
+    auth_backoff: seconds an address is locked out after its first wrong token (doubles per failure).
+    ssl_context: serve TLS (``wss://``) with this server-side context.
     """
 
-    def __init__(self, policy: Policy, token: str | None = None, max_message_bytes: int = 16 << 20,
+    def __init__(self, policy: Policy, token: str | None = None, max_message_bytes: int | None = None,
                  max_clients: int = 64, handshake_timeout: float = 10.0, log: Callable[[str], None] | None = None,
-                 decode_threads: int = 2, precision: str = "fp32", max_batch: int = 32):
+                 decode_threads: int = 2, precision: str = "fp32", max_batch: int = 32, max_pending: int = 16,
+                 idle_timeout: float = 300.0, evict_idle_after: float = 30.0, instruction_cache: int = 32,
+                 max_instruction_chars: int = 1000, embed_queue: int = 2,
+                 embed_fn: Callable[[list[str]], np.ndarray] | None = None, auth_backoff: float = 0.25,
+                 ssl_context: ssl.SSLContext | None = None):
+        if max_message_bytes is None:
+            max_message_bytes = message_limit(policy.describe(), max_instruction_chars)
         if max_message_bytes < 1024:
             raise ValueError(f"max_message_bytes={max_message_bytes} is too small for any observation")
+        if min(handshake_timeout, idle_timeout) <= 0 or evict_idle_after < 0 or max_pending < 1:
+            raise ValueError("handshake_timeout and idle_timeout must be > 0, evict_idle_after >= 0, "
+                             "max_pending >= 1")
         self.policy, self.token = policy, token or None
         self.max_message_bytes, self.max_clients = int(max_message_bytes), int(max_clients)
-        self.handshake_timeout = float(handshake_timeout)
-        self.precision = precision
-        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.max_pending = int(max_pending)
+        self.handshake_timeout, self.idle_timeout = float(handshake_timeout), float(idle_timeout)
+        self.evict_idle_after = float(evict_idle_after)
+        self.precision, self.ssl_context = precision, ssl_context
+        self._log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self.sessions: dict[str, Session] = {}
+        self.pending = 0  # connections that have not said hello yet
         self.batcher = BatchedPolicy(policy, max_sessions=max_clients, max_batch=max_batch, precision=precision)
         self._decode_pool = ThreadPoolExecutor(max(1, decode_threads), thread_name_prefix="baku-decode")
+        model = policy.model
+        known = {s: model.instr_emb[i].detach().cpu().numpy() for i, s in enumerate(policy.spec.instructions)} \
+            if model.use_lang else {}
+        if embed_fn is None and policy.allow_new_instructions and model.use_lang:
+            embed_fn = embed_uncached
+        self.instructions = InstructionTable(known, embed_fn if policy.allow_new_instructions else None,
+                                             instruction_cache, max_instruction_chars, embed_queue)
+        self.auth = AuthLimiter(base=auth_backoff, cap=max(10.0, auth_backoff))
         self.metadata = dict(policy.describe())
         self.metadata.update(server=SERVER_NAME, protocol=P.PROTOCOL_VERSION, image_encodings=self._encodings(),
                              precision=precision)
+        self.limits = {"max_message_bytes": self.max_message_bytes, "max_instruction_chars": int(max_instruction_chars),
+                       "idle_timeout_s": self.idle_timeout, "handshake_timeout_s": self.handshake_timeout,
+                       "max_clients": self.max_clients}
         self.port: int | None = None
         self.requests = 0
         self.errors = 0
@@ -76,12 +118,17 @@ class PolicyServer:
         except ImportError:
             return ["raw"]
 
+    def log(self, line: str) -> None:
+        """Log one event; a line is never longer than MAX_LOG_LINE (client values are cut before that)."""
+        self._log(line if len(line) <= MAX_LOG_LINE else line[:MAX_LOG_LINE] + f"... ({len(line)} chars)")
+
     # --- running ---------------------------------------------------------------------------
     async def serve(self, host: str = "127.0.0.1", port: int = 8765, ready: Callable[[int], None] | None = None,
                     stop: asyncio.Event | None = None) -> None:
         """Serve until ``stop`` is set (or forever). ready(port) is called once listening (port 0 = any free)."""
-        async with serve(self._handler, host, port, max_size=4 * self.max_message_bytes, compression=None,
-                         ping_interval=20, ping_timeout=20, close_timeout=2) as server:
+        async with serve(self._handler, host, port, max_size=2 * self.max_message_bytes, max_queue=1,
+                         compression=None, ping_interval=20, ping_timeout=20, close_timeout=2,
+                         open_timeout=self.handshake_timeout, ssl=self.ssl_context) as server:
             self.port = server.sockets[0].getsockname()[1]
             if ready is not None:
                 ready(self.port)
@@ -98,6 +145,7 @@ class PolicyServer:
 
     def close(self) -> None:
         self.batcher.shutdown()
+        self.instructions.close()
         self._decode_pool.shutdown(wait=False, cancel_futures=True)
 
     # --- one connection ----------------------------------------------------------------------
@@ -108,9 +156,56 @@ class PolicyServer:
         self.errors += 1
         await self._send(ws, P.error(e.code, e.message, rid, e.fatal))
 
+    @staticmethod
+    def _peer(ws: ServerConnection) -> tuple[str, str]:
+        addr = ws.remote_address
+        return (str(addr[0]), "%s:%s" % tuple(addr[:2])) if addr else ("?", "?")
+
+    def _check_token(self, msg: dict, ip: str) -> None:
+        """Constant-time token check with a per-address lock-out after wrong tokens."""
+        if self.token is None:
+            return
+        wait = self.auth.locked(ip)
+        if wait > 0:
+            raise P.ProtocolError("rate_limited", f"too many wrong tokens from {ip}; try again in {wait:.1f} s")
+        if not hmac.compare_digest((msg.get("token") or "").encode(), self.token.encode()):
+            n, lock, refused = self.auth.failed(ip)
+            self.log(f"wrong token from {ip} (failure {n}; {refused} tries refused while locked; locked for "
+                     f"{lock:.2f} s)")
+            raise P.ProtocolError("unauthorized", "missing or wrong token")
+        self.auth.succeeded(ip)
+
+    def _evict_idle(self) -> int | None:
+        """When full: free the slot of the longest-idle session silent for >= evict_idle_after s, if any."""
+        if self.evict_idle_after <= 0:
+            return None
+        now = time.monotonic()
+        idle = [s for s in self.sessions.values() if not s.busy and now - s.last_active >= self.evict_idle_after]
+        if not idle:
+            return None
+        victim = min(idle, key=lambda s: s.last_active)
+        victim.evicted = True
+        self.sessions.pop(victim.id, None)
+        self.batcher.close(victim.slot)
+        self.log(f"session {victim.id} from {victim.peer} evicted after {now - victim.last_active:.1f} s idle "
+                 "(server full)")
+        if victim.ws is not None:
+            asyncio.get_running_loop().create_task(self._close(victim.ws, P.ProtocolError(
+                "evicted", f"this session was idle for {now - victim.last_active:.0f} s and the server was full; "
+                           "its slot went to a new client (reconnect for a new session)")))
+        return self.batcher.open()
+
+    async def _close(self, ws: ServerConnection, e: P.ProtocolError) -> None:
+        try:
+            await self._error(ws, e, None)
+            await ws.close(1008 if e.code in ("unauthorized", "rate_limited") else 1000, e.code)
+        except ConnectionClosed:
+            pass
+
     async def _handshake(self, ws: ServerConnection) -> Session | None:
         """Wait for a valid hello (other messages get ``not_ready`` errors); None if the client is refused."""
         deadline = time.monotonic() + self.handshake_timeout
+        ip, peer = self._peer(ws)
         while True:
             try:
                 raw = await asyncio.wait_for(ws.recv(), max(0.0, deadline - time.monotonic()))
@@ -126,60 +221,89 @@ class PolicyServer:
                 if kind != "hello":
                     raise P.ProtocolError("not_ready", f"send a 'hello' (protocol version {P.PROTOCOL_VERSION}) "
                                                        f"before {kind!r}")
-                if self.token is not None and not hmac.compare_digest(
-                        (msg.get("token") or "").encode(), self.token.encode()):
-                    raise P.ProtocolError("unauthorized", "missing or wrong token")
+                self._check_token(msg, ip)
                 slot = self.batcher.open()
                 if slot is None:
-                    raise P.ProtocolError("server_full", f"the server already serves {self.max_clients} clients")
+                    slot = self._evict_idle()
+                if slot is None:
+                    raise P.ProtocolError("server_full", f"the server already serves {self.max_clients} clients, "
+                                                         "none of them idle")
             except P.ProtocolError as e:
                 await self._error(ws, e, rid)
                 if e.fatal:
                     return None
                 continue
-            peer = "%s:%s" % ws.remote_address[:2] if ws.remote_address else "?"
             session = Session(self.metadata, slot, peer)
+            session.ws = ws
             self.sessions[session.id] = session
             try:
                 await self._send(ws, {"type": "hello", "version": P.PROTOCOL_VERSION, "session": session.id,
-                                      "metadata": self.metadata, "max_message_bytes": self.max_message_bytes})
+                                      "metadata": self.metadata, "max_message_bytes": self.max_message_bytes,
+                                      "limits": self.limits})
             except BaseException:  # the client left during the handshake: give the slot back
-                self.sessions.pop(session.id, None)
-                self.batcher.close(slot)
+                self._release(session)
                 raise
-            self.log(f"session {session.id} opened from {peer} (client {msg.get('client')!r}); "
+            self.log(f"session {session.id} opened from {peer} (client {P.short(msg.get('client'), 80)}); "
                      f"{len(self.sessions)} active")
             return session
 
+    def _release(self, session: Session) -> None:
+        if not session.evicted and self.sessions.pop(session.id, None) is not None:
+            self.batcher.close(session.slot)
+
     async def _handler(self, ws: ServerConnection) -> None:
+        if self.pending >= self.max_pending:  # counted before anything is read from it
+            self.errors += 1
+            await self._close(ws, P.ProtocolError("server_full", f"{self.max_pending} connections are already "
+                                                                 "waiting for their hello; try again"))
+            return
+        self.pending += 1
         session = None
         try:
-            session = await self._handshake(ws)
+            try:
+                session = await self._handshake(ws)
+            finally:
+                self.pending -= 1
             if session is None:
                 await ws.close(1008, "refused")
                 return
-            async for raw in ws:
-                await self._send(ws, await self._respond(session, raw))
+            while not session.evicted:
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), self.idle_timeout)
+                except asyncio.TimeoutError:
+                    self.log(f"session {session.id} closed: idle for {self.idle_timeout:g} s")
+                    await self._close(ws, P.ProtocolError("idle_timeout", f"no message for {self.idle_timeout:g} s "
+                                                                          "(reconnect for a new session)"))
+                    return
+                if session.evicted:  # the slot went to someone else while this message was arriving
+                    return
+                session.busy, session.last_active = True, time.monotonic()
+                try:
+                    reply = await self._respond(session, raw)
+                finally:
+                    session.busy, session.last_active = False, time.monotonic()
+                await self._send(ws, reply)
         except ConnectionClosed:
             pass
         finally:
             if session is not None:
-                self.sessions.pop(session.id, None)
-                self.batcher.close(session.slot)
+                self._release(session)
                 self.log(f"session {session.id} closed after {session.requests} requests; "
                          f"{len(self.sessions)} active")
 
-    def _decode(self, session: Session, wire_obs: dict) -> dict:
-        """Decode one observation (decode pool). A new instruction is embedded here, so loading the
-        text encoder the first time never stalls the inference thread that every robot shares."""
-        obs = session.decode(wire_obs)
-        text = obs.get("instruction")
-        if isinstance(text, str) and text.strip() and self.policy.model.use_lang:
-            try:
-                self.policy.embed_instructions([text.strip()])
-            except ObservationError as e:
-                raise P.ProtocolError("bad_observation", str(e)) from None
-        return obs
+    async def _instruction(self, obs: dict) -> np.ndarray | None:
+        """The embedding of a language policy's instruction (validated, stripped in ``obs``): from the
+        table at once, or awaited from the embedding worker without holding any shared thread."""
+        if not self.policy.model.use_lang:
+            return None
+        if "instruction" not in obs:
+            raise P.ProtocolError("bad_observation", "key 'instruction' is missing (this policy is conditioned on "
+                                                     "language)")
+        text = obs["instruction"] = self.instructions.check(obs["instruction"])
+        emb = self.instructions.get(text)
+        if emb is None:
+            emb = await asyncio.wrap_future(self.instructions.request(text))
+        return emb
 
     async def _respond(self, session: Session, raw) -> dict:
         """One request -> its reply (an error reply for anything malformed; never raises)."""
@@ -189,8 +313,13 @@ class PolicyServer:
         session.requests += 1
         self.requests += 1
         try:
-            msg = P.unpack(raw, self.max_message_bytes) if isinstance(raw, str) or len(raw) < 65536 else \
-                await loop.run_in_executor(self._decode_pool, P.unpack, raw, self.max_message_bytes)
+            try:
+                msg = P.unpack(raw, self.max_message_bytes) if isinstance(raw, str) or len(raw) < 65536 else \
+                    await loop.run_in_executor(self._decode_pool, P.unpack, raw, self.max_message_bytes)
+            except P.ProtocolError as e:
+                if e.code == "bad_encoding":  # e.g. a corrupt array in a readable envelope: say which request
+                    rid = P.peek_id(raw)
+                raise
             rid = P.request_id(msg)
             kind = P.check_request(msg)
             if kind == "hello":
@@ -201,10 +330,11 @@ class PolicyServer:
                 await loop.run_in_executor(self._decode_pool, self.batcher.reset, session.slot)
                 session.step = 0
                 return {"type": "reset", "id": rid}
-            obs = await loop.run_in_executor(self._decode_pool, self._decode, session, msg["obs"])
+            obs = await loop.run_in_executor(self._decode_pool, session.decode, msg["obs"])
+            emb = await self._instruction(obs)
             t_dec = time.perf_counter()
             action, chunk, t_start, batch = await asyncio.wrap_future(
-                self.batcher.submit(session.slot, obs, msg.get("return_chunk", False)))
+                self.batcher.submit(session.slot, obs, msg.get("return_chunk", False), embedding=emb))
             t_done = time.perf_counter()
             session.step += 1
             reply = {"type": "action", "id": rid, "action": action, "step": session.step,
@@ -220,4 +350,4 @@ class PolicyServer:
         except Exception as e:  # a bug, not the client's fault: report it, keep serving
             self.errors += 1
             self.log(f"session {session.id}: internal error\n{traceback.format_exc()}")
-            return P.error("internal", f"{type(e).__name__}: {e}", rid, fatal=False)
+            return P.error("internal", f"{type(e).__name__}: {P.short(str(e))}", rid, fatal=False)
