@@ -57,3 +57,45 @@ def test_unknown_group_is_rejected_with_the_list(capsys):
     assert main(["ablate", "nosuchgroup", "tiny"]) == 2
     err = capsys.readouterr().err
     assert "nosuchgroup" in err and "action_head" in err
+
+
+def test_rows_are_evaluated_and_the_table_reports_their_success(tmp_path, monkeypatch):
+    """The evaluation branch: each row's checkpoint is run in Meta-World (1 task, 1 episode, 5 steps), its
+    success lands in the JSON and Markdown tables, and a re-run reuses the stored results."""
+    pytest.importorskip("metaworld")
+    import baku.eval.runner as runner
+    from baku.suites.collect import CollectConfig, collect
+
+    data = tmp_path / "demos"
+    collect(CollectConfig(tasks="drawer-close", demos=2, images=False, out=str(data), tail=2), progress=False)
+    base = apply_overrides(preset("tiny"), [f"data.path={data}", "suite=metaworld", "data.obs=state",
+                                            "train.steps=2", "train.batch_size=4", "model.n_layer=1",
+                                            "train.progress=false", "data.val_fraction=0"])
+    calls = []
+    real = runner.evaluate_checkpoint
+
+    def counted(path, **kw):
+        calls.append((str(path), kw))
+        return real(path, **kw)
+
+    monkeypatch.setattr(runner, "evaluate_checkpoint", counted)
+    eval_kw = {"episodes": 1, "horizon": 5, "workers": 0, "envs": 1, "videos": 0, "progress": False}
+    out = tmp_path / "abl"
+    res = run_group("chunking", base, out, eval_kw, log=lambda *a: None)
+    assert [c[0] for c in calls] == [str(out / "chunking-0"), str(out / "chunking-1")]
+    assert all(c[1]["out"] == out / f"chunking-{i}-eval" for i, c in enumerate(calls))
+    for i, row in enumerate(res["rows"]):
+        ev = json.loads((out / f"chunking-{i}-eval" / "results.json").read_text())
+        assert row["episodes"] == 1 == ev["mean"]["episodes"]
+        assert row["success"] == ev["mean"]["rate"] and row["success"] in (0.0, 1.0)
+        lo, hi = row["ci95"]
+        assert 0.0 <= lo <= row["success"] <= hi <= 1.0 and hi - lo > 0.5  # one episode: a wide interval
+        assert row["paper"] == [0.78, 0.79][i]  # the Meta-World column
+    md = (out / "ablation_chunking.md").read_text().splitlines()
+    for row in res["rows"]:
+        line = next(s for s in md if s.startswith(f"| {row['label']} |"))
+        assert f"{row['success']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]" in line and "—" not in line
+    assert json.loads((out / "ablation_chunking.json").read_text()) == res
+    calls.clear()
+    again = run_group("chunking", base, out, eval_kw, log=lambda *a: None)  # trained and evaluated: reused
+    assert calls == [] and [r["success"] for r in again["rows"]] == [r["success"] for r in res["rows"]]

@@ -41,9 +41,12 @@ GROUPS: dict[str, list[Row]] = {
     "history": [Row("no history", [], (0.90, 0.79, 0.70)),
                 Row("history, last-step loss", ["data.history=10", "model.history_loss=last"], (0.54, 0.08, 0.37)),
                 Row("history, multi-step loss", ["data.history=10", "model.history_loss=all"], (0.90, 0.82, 0.68))],
+    # Goal rows without the instruction (the reference's use_language=false, which its instructions pair
+    # with goal prompts): model.prompt=goal alone would prompt the goal images after the text token.
     "goal_modality": [Row("Text", [], (0.90, 0.79, None)),
-                      Row("Goal image", ["model.prompt=goal"], (0.88, 0.81, None)),
-                      Row("Intermediate image", ["model.prompt=intermediate_goal"], (0.91, 0.80, None))],
+                      Row("Goal image", ["model.prompt=goal", "model.language=false"], (0.88, 0.81, None)),
+                      Row("Intermediate image", ["model.prompt=intermediate_goal", "model.language=false"],
+                          (0.91, 0.80, None))],
     "film": [Row("without FiLM", ["model.film=false"], (0.87, 0.79, None)),
              Row("with FiLM", [], (0.90, 0.79, None))],
     "encoders": [Row("shared encoder", [], (None, None, None)),

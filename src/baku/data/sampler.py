@@ -68,7 +68,7 @@ class WindowSampler:
 
     def __init__(self, store: EpisodeStore, episodes: list[int] | None = None, history: int = 1, chunk: int = 10,
                  balance: str = "task", seed: int = 0, cameras: list[str] | None = None, goal: str = "text",
-                 goal_k: int = 30):
+                 goal_k: int = 30, goal_jitter: int = 0):
         if history < 1 or chunk < 1:
             raise ValueError(f"history and chunk must be >= 1, got history={history} chunk={chunk}")
         if balance not in ("task", "frame"):
@@ -76,7 +76,7 @@ class WindowSampler:
         if goal not in ("text", "goal", "intermediate_goal"):
             raise ValueError(f"goal must be text, goal or intermediate_goal, got {goal!r}")
         self.store, self.h, self.q, self.balance, self.seed = store, history, chunk, balance, seed
-        self.goal, self.goal_k = goal, goal_k
+        self.goal, self.goal_k, self.goal_jitter = goal, goal_k, goal_jitter
         self.episodes = np.array(sorted(episodes if episodes is not None else range(len(store))), dtype=np.int64)
         if len(self.episodes) == 0:
             raise ValueError("the sampler was given no episodes")
@@ -110,8 +110,10 @@ class WindowSampler:
         """This rank's shard of global batch ``step`` (global size ``batch_size``)."""
         eps, anchors = self.draw(step, batch_size)
         goal_eps = self.draw_goal_episodes(eps, np.random.default_rng([self.seed, step, 1]))
+        jitter = self.draw_goal_jitter(len(eps), np.random.default_rng([self.seed, step, 2]))
         sl = slice(rank * (batch_size // world), (rank + 1) * (batch_size // world))
-        return self.fetch(eps[sl], anchors[sl], None if goal_eps is None else goal_eps[sl])
+        return self.fetch(eps[sl], anchors[sl], None if goal_eps is None else goal_eps[sl],
+                          None if jitter is None else jitter[sl])
 
     def draw_goal_episodes(self, eps: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
         """For goal prompts: another demonstration of the same task (itself if it is the only one)."""
@@ -124,8 +126,17 @@ class WindowSampler:
             out.append(int((others if len(others) else pool)[rng.integers(0, len(others) or len(pool))]))
         return np.array(out, np.int64)
 
-    def goal_frames(self, eps: np.ndarray, anchors: np.ndarray, goal_eps: np.ndarray | None) -> np.ndarray:
-        """uint8[B, V, H, W, 3]: the last frame of ``goal_eps`` (goal) or frame t+k of the same demo."""
+    def draw_goal_jitter(self, n: int, rng: np.random.Generator) -> np.ndarray | None:
+        """For intermediate goals: offsets [n] in [-J, J) added to goal_k (J = ``goal_jitter``, as the
+        reference's ``randint(-30, 30)``), so the policy does not learn one fixed look-ahead."""
+        if self.goal != "intermediate_goal":
+            return None
+        return rng.integers(-self.goal_jitter, self.goal_jitter, n) if self.goal_jitter else np.zeros(n, np.int64)
+
+    def goal_frames(self, eps: np.ndarray, anchors: np.ndarray, goal_eps: np.ndarray | None,
+                    jitter: np.ndarray | None = None) -> np.ndarray:
+        """uint8[B, V, H, W, 3]: the last frame of ``goal_eps`` (goal) or, in the same demo, frame
+        min(t + k + jitter, L - 1), never one before the current step t (jitter [B] or None = 0)."""
         st = self.store
         H, W, _ = st.keys[f"images.{self.cameras[0]}"]["shape"]
         out = np.empty((len(eps), len(self.cameras), H, W, 3), np.uint8)
@@ -134,12 +145,14 @@ class WindowSampler:
                 src = int(goal_eps[b])
                 row = int(st.episodes[src]["length"]) - 1
             else:
-                src, row = ep, min(t + self.goal_k, int(st.episodes[ep]["length"]) - 1)
+                ahead = max(0, self.goal_k + (0 if jitter is None else int(jitter[b])))
+                src, row = ep, min(t + ahead, int(st.episodes[ep]["length"]) - 1)
             for v, cam in enumerate(self.cameras):
                 out[b, v] = st.read(src, f"images.{cam}", row, row + 1)[0]
         return out
 
-    def fetch(self, eps: np.ndarray, anchors: np.ndarray, goal_eps: np.ndarray | None = None) -> Batch:
+    def fetch(self, eps: np.ndarray, anchors: np.ndarray, goal_eps: np.ndarray | None = None,
+              goal_jitter: np.ndarray | None = None) -> Batch:
         st, h, q = self.store, self.h, self.q
         B = len(eps)
         act_dim = st.dim("actions")
@@ -172,6 +185,8 @@ class WindowSampler:
         if self.goal != "text" and self.cameras:
             if self.goal == "goal" and goal_eps is None:
                 goal_eps = self.draw_goal_episodes(eps, np.random.default_rng([self.seed, int(eps.sum())]))
-            goal = self.goal_frames(eps, anchors, goal_eps)
+            if self.goal == "intermediate_goal" and goal_jitter is None:
+                goal_jitter = self.draw_goal_jitter(B, np.random.default_rng([self.seed, int(eps.sum()), 2]))
+            goal = self.goal_frames(eps, anchors, goal_eps, goal_jitter)
         return Batch(images, low.get("proprio"), low.get("state"), actions, action_mask, obs_mask, instr, task,
                      goal)

@@ -2,7 +2,9 @@
 
 Tokens (one row per step, prompt once in front)::
 
-    [lang] + for t in 1..T: [view_1(t) ... view_V(t), proprio(t) | state(t), ACT]
+    [lang] [goal_1 ... goal_V] + for t in 1..T: [view_1(t) ... view_V(t), proprio(t) | state(t), ACT]
+
+(lang unless model.language=false; goal views only with model.prompt=goal|intermediate_goal.)
 
 The trunk's outputs at the ACT positions ([B, T, hidden]) go to the action head, which
 predicts a whole chunk of q actions per step as one q*A vector.
@@ -52,7 +54,9 @@ class BakuModel(nn.Module):
         self.cfg, self.spec = cfg, spec
         self.history, self.chunk = d.history, d.chunk
         self.goal = m.prompt != "text"
-        self.use_lang = m.language and not self.goal  # goal-image prompts replace the instruction
+        # As the reference: goal images are prompted after the instruction token, and FiLM'd by it,
+        # unless model.language=false (its use_language=false), which runs on goal images alone.
+        self.use_lang = m.language
         self.use_state = d.obs == "state"
         self.cameras = [] if self.use_state else list(spec.cameras)
         self.use_proprio = (not self.use_state) and d.use_proprio and spec.proprio_dim > 0
@@ -73,7 +77,7 @@ class BakuModel(nn.Module):
         self.merge = nn.Linear(sensory * R, R) if m.tokens == "concat" else None
         obs_tokens = 1 if self.merge is not None else sensory
         self.tokens_per_step = obs_tokens + 1
-        self.n_prompt = len(self.cameras) if self.goal else int(self.use_lang)
+        self.n_prompt = int(self.use_lang) + (len(self.cameras) if self.goal else 0)  # [lang] [goal views]
         if m.trunk == "gpt":
             need = self.n_prompt + self.history * self.tokens_per_step
             block = m.block_size or need
@@ -137,15 +141,12 @@ class BakuModel(nn.Module):
         obs = torch.cat(step_tokens, dim=2)  # [B, T, K, R]
         if self.merge is not None:
             obs = self.merge(obs.flatten(2)).unsqueeze(2)
-        prompt = None
+        parts = [] if cond is None else [cond.unsqueeze(1).to(obs.dtype)]  # [B, 1, R]
         if self.goal:
             if goal_images is None:
                 raise ValueError(f"model.prompt={self.cfg.model.prompt} needs goal images")
-            prompt = self.encode_images(goal_images.unsqueeze(1), None)[:, 0]  # [B, V, R]
-        elif cond is not None:
-            prompt = cond.unsqueeze(1)
-        if prompt is not None:
-            prompt = prompt.to(obs.dtype)
+            parts.append(self.encode_images(goal_images.unsqueeze(1), cond)[:, 0].to(obs.dtype))  # [B, V, R]
+        prompt = torch.cat(parts, dim=1) if parts else None  # [B, n_prompt, R]
         if isinstance(self.trunk, MLPTrunk):
             return self.trunk(prompt, obs)
         act = self.action_token.to(obs.dtype).expand(B, T, 1, -1)

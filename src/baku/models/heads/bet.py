@@ -4,8 +4,9 @@ Pre-fit stage: k-means with ``bet_bins`` (64) centers on the training chunks (wh
 vectors, masked steps canonicalized), computed once before training by
 ``baku.train.prefit`` and stored as the ``centers`` buffer, so it is in every checkpoint.
 
-Network: ``head_layers`` hidden Linear-ReLU layers, a bin classifier (K logits) and an
-offset regressor with one q*A offset per bin ([K, q*A], as in the original BeT).
+Network: the reference's shared trunk (``head_layers`` (2) Linear-ReLU layers and one more
+Linear with no activation), a bin classifier (K logits) and an offset regressor with one
+q*A offset per bin ([K, q*A], as in the original BeT).
 
 Training: the true bin is the center nearest to the target chunk; the classifier gets a
 focal loss (gamma = ``focal_gamma``) on it, and the offset *of the true bin* is regressed
@@ -50,14 +51,15 @@ class BeTHead(FittedHead):
     def __init__(self, in_dim: int, action_dim: int, chunk: int, cfg):
         super().__init__(in_dim, action_dim, chunk, cfg)
         self.bins = int(getattr(cfg, "bet_bins", 64))
-        self.kmeans_iters = int(getattr(cfg, "bet_kmeans_iters", 100))
+        self.kmeans_iters = int(getattr(cfg, "bet_kmeans_iters", 200))
         self.offset_weight = float(getattr(cfg, "bet_offset_weight", 100.0))
         self.gamma = float(getattr(cfg, "focal_gamma", 2.0))
         self.inference = str(getattr(cfg, "bet_inference", "sample"))
         if self.inference not in BET_INFERENCE:
             raise ValueError(f"bet_inference={self.inference!r}: choose one of {list(BET_INFERENCE)}")
         h = cfg.head_hidden
-        self.trunk = mlp([in_dim] + [h] * cfg.head_layers, out_act=nn.ReLU())
+        # As the reference: Linear-ReLU x head_layers, then Linear(h, h) with no activation.
+        self.trunk = mlp([in_dim] + [h] * (cfg.head_layers + 1))
         self.bin_head = nn.Linear(h, self.bins)
         self.offset_head = nn.Linear(h, self.bins * self.out_dim)
         self.register_buffer("centers", torch.zeros(self.bins, self.out_dim))

@@ -1,6 +1,7 @@
 """Gaussian-mixture head (Lynch et al. 2020; BAKU appendix A.2): 5 modes over the whole chunk.
 
-Network: ``head_layers`` hidden Linear-ReLU layers of ``head_hidden``, then three linear
+Network: the reference's shared trunk, ``head_layers`` (2) Linear-ReLU layers of ``head_hidden``
+and one more Linear with no activation (three Linear layers in all), then three linear
 maps: mode means (tanh, since min/max-normalized targets live in [-1, 1]), per-element
 scales (softplus + ``gmm_min_std``) and mode logits. Each mode is a diagonal Gaussian over
 the q*A chunk vector. The loss is the mixture's negative log-likelihood of the real chunk
@@ -38,7 +39,8 @@ class GMMHead(ActionHead):
         if self.inference not in GMM_INFERENCE:
             raise ValueError(f"gmm_inference={self.inference!r}: choose one of {list(GMM_INFERENCE)}")
         h = cfg.head_hidden
-        self.trunk = mlp([in_dim] + [h] * cfg.head_layers, out_act=nn.ReLU())
+        # As the reference: Linear-ReLU x head_layers, then Linear(h, h) with no activation.
+        self.trunk = mlp([in_dim] + [h] * (cfg.head_layers + 1))
         self.mean = nn.Linear(h, self.modes * self.out_dim)
         self.scale = nn.Linear(h, self.modes * self.out_dim)
         self.logits = nn.Linear(h, self.modes)

@@ -6,9 +6,11 @@ with progress and logs, cached across runs and resumes. Its weights are frozen
 parameters/buffers of this head (``vq.*``), so checkpoints carry them; the trainer's
 optimizer never updates them (requires_grad is False outside the fit).
 
-Network (the reference's ``sequentially_select``): a shared Linear-ReLU trunk; code-1
-logits from the feature; code-j logits from the feature and one-hot codes < j; offsets
-[n_q, K, q*A], one per (level, code), summed over the selected codes.
+Network (the reference's ``sequentially_select``, three separate MLPs on the trunk feature,
+no shared layers): code-1 logits from the feature (``head_layers`` (2) Linear-ReLU layers,
+then Linear to K); code-j logits from the feature and one-hot codes < j (one hidden layer);
+offsets [n_q, K, q*A] (``head_layers`` hidden layers), one per (level, code), summed over
+the selected codes. 916,960 trainable parameters at the LIBERO config, as the reference.
 
 Training: the true codes are the VQ-VAE codes of the target chunk. Focal losses on every
 level (weights 5 and 0.5 as the reference; level j conditioned on the TRUE codes < j);
@@ -57,10 +59,11 @@ class VQBeTHead(FittedHead):
                                 self.codes)
         self.vq.requires_grad_(False)
         h, K = cfg.head_hidden, self.codes
-        self.trunk = mlp([in_dim] + [h] * cfg.head_layers, out_act=nn.ReLU())
+        hidden = [h] * cfg.head_layers
+        # As the reference: MLP(D, [h, h, K]), MLP(D + K, [h, K]) and MLP(D, [h, h, n_q*K*q*A]).
         self.code_heads = nn.ModuleList(
-            [nn.Linear(h, K)] + [mlp([h + j * K, h, K]) for j in range(1, self.quantizers)])
-        self.offset_head = nn.Linear(h, self.quantizers * K * self.out_dim)
+            [mlp([in_dim, *hidden, K])] + [mlp([in_dim + j * K, h, K]) for j in range(1, self.quantizers)])
+        self.offset_head = mlp([in_dim, *hidden, self.quantizers * K * self.out_dim])
 
     def fit_config(self) -> dict:
         return {**super().fit_config(), "quantizers": self.quantizers, "codes": self.codes, **self.vq_cfg}
@@ -76,7 +79,7 @@ class VQBeTHead(FittedHead):
 
     # ------------------------------------------------------------------------------------------
     def _logits(self, z: torch.Tensor, j: int, prev: torch.Tensor) -> torch.Tensor:
-        """Level-j code logits [..., K] from trunk output z [..., h] and codes < j (long [..., j])."""
+        """Level-j code logits [..., K] from the feature z [..., D] and codes < j (long [..., j])."""
         if j == 0:
             return self.code_heads[0](z).float()
         onehot = F.one_hot(prev[..., :j], self.codes).flatten(-2).to(z.dtype)
@@ -92,7 +95,7 @@ class VQBeTHead(FittedHead):
         return self.offset_head(z).float().reshape(*z.shape[:-1], self.quantizers, self.codes, self.out_dim)
 
     def loss(self, feat, target, mask):
-        z = self.trunk(feat)
+        z = feat
         true = self.vq.codes_of(fill_masked(target.float(), mask, self.action_dim))  # [B, T, n_q]
         valid = row_valid(mask)
         out: dict[str, torch.Tensor] = {}
@@ -115,7 +118,7 @@ class VQBeTHead(FittedHead):
     def predict(self, feat: torch.Tensor, inference: str | None = None) -> torch.Tensor:
         """feat [B, T, D] -> chunks [B, T, q*A] from the PREDICTED codes, chosen level by level."""
         how = inference or self.inference
-        z = self.trunk(feat)
+        z = feat
         codes = torch.zeros(*feat.shape[:-1], self.quantizers, dtype=torch.long, device=feat.device)
         for j in range(self.quantizers):
             codes[..., j] = pick(self._logits(z, j, codes), how)
