@@ -30,8 +30,12 @@ class DataConfig:
     """Action chunk length q predicted per step (paper: 10 LIBERO/Meta-World, 3 DMC, 20 xArm)."""
     balance: Literal["task", "frame"] = "task"
     """Sample a task uniformly, then an episode, then a step (paper) or sample frames uniformly."""
-    val_fraction: float = 0.05
-    """Fraction of each task's episodes held out for validation loss."""
+    val_fraction: float = 0.0
+    """Fraction of each task's episodes held out for a validation loss (0 = none: every demonstration
+    is trained on, as the authors' code; at least one episode per task is always trained on)."""
+    val_episodes: list[int] = field(default_factory=list)
+    """Episodes held out for a validation loss, by their index in the dataset (``episodes/000042`` is 42;
+    what errors and ``baku info`` call "episode 42"), e.g. ``data.val_episodes=3,17,42``; never trained on."""
     max_episodes_per_task: int = 0
     """Use at most this many episodes per task (0 = all; paper: 35 Meta-World, 50 LIBERO)."""
     cameras: list[str] = field(default_factory=list)
@@ -353,6 +357,11 @@ def validate(cfg: Config) -> None:
         (cfg.data.chunk >= 1, "data.chunk must be >= 1"),
         (cfg.data.goal_k >= 0 and cfg.data.goal_jitter >= 0, "data.goal_k and data.goal_jitter must be >= 0"),
         (0 <= cfg.data.val_fraction < 1, "data.val_fraction must be in [0, 1)"),
+        (all(e >= 0 for e in cfg.data.val_episodes), f"data.val_episodes: episode indices are >= 0, got "
+                                                      f"{[e for e in cfg.data.val_episodes if e < 0][:1]}"),
+        (not (cfg.data.val_episodes and cfg.data.val_fraction), "data.val_episodes and data.val_fraction: "
+                                                                "hold out episodes by name or by fraction, not both "
+                                                                "(with data.val_episodes, set data.val_fraction=0)"),
         (cfg.train.steps >= 1, "train.steps must be >= 1"),
         (cfg.train.batch_size >= 1, "train.batch_size must be >= 1"),
         (cfg.train.lr > 0, "train.lr must be > 0"),

@@ -23,12 +23,14 @@ import numpy as np
 from baku.data.store import EpisodeStore
 
 
-def split_episodes(store: EpisodeStore, val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
-    """Split episode ids into train / validation, per task, keeping at least one training episode per task."""
+def split_episodes(store: EpisodeStore, val_fraction: float, seed: int = 0,
+                   episodes: list[int] | None = None) -> tuple[list[int], list[int]]:
+    """Split episode ids (``episodes``, default all) into train / validation: round(val_fraction x n) of each
+    task's n episodes, drawn with ``seed``, keeping at least one training episode per task (0 = no split)."""
     rng = np.random.default_rng(seed)
     by_task: dict[str, list[int]] = {}
-    for e in store.episodes:
-        by_task.setdefault(e["task"], []).append(e["id"])
+    for i in (range(len(store)) if episodes is None else episodes):
+        by_task.setdefault(store.episodes[i]["task"], []).append(int(i))
     train, val = [], []
     for ids in by_task.values():
         ids = list(rng.permutation(ids))

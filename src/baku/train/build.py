@@ -35,6 +35,29 @@ def _limit_per_task(store: EpisodeStore, ids: list[int], k: int) -> list[int]:
     return out
 
 
+def split_train_val(store: EpisodeStore, cfg: Config) -> tuple[list[int], list[int]]:
+    """Training and validation episode indices. By default every episode trains (the authors' code has no
+    validation split). ``data.val_episodes`` names held-out episodes, ``data.val_fraction`` draws a fraction
+    of each task's (seeded by ``train.seed``); either way held-out episodes are chosen first and are never
+    trained on, and ``data.max_episodes_per_task`` caps the training episodes that remain."""
+    d = cfg.data
+    if d.val_episodes:
+        missing = [e for e in d.val_episodes if not 0 <= e < len(store)]
+        if missing:
+            raise DatasetError(f"data.val_episodes: episode {missing[0]} is not in {store.root} (it has "
+                               f"{len(store)} episodes, 0-{len(store) - 1})")
+        val = sorted(set(d.val_episodes))
+        held = set(val)
+        train = [i for i in range(len(store)) if i not in held]
+    else:
+        train, val = split_episodes(store, d.val_fraction, cfg.train.seed)
+    train = _limit_per_task(store, train, d.max_episodes_per_task)
+    if not train:
+        raise DatasetError(f"data.val_episodes: holds out all {len(store)} episodes of {store.root}; "
+                           f"nothing is left to train on")
+    return train, val
+
+
 def build(cfg: Config, embed_text: bool = True) -> Built:
     d = cfg.data
     if not d.path:
@@ -53,10 +76,7 @@ def build(cfg: Config, embed_text: bool = True) -> Built:
         if size != [cfg.model.image_size] * 2:
             raise DatasetError(f"{store.root}: images are {size[0]}x{size[1]} but model.image_size="
                                f"{cfg.model.image_size}; set model.image_size={size[0]} or re-collect")
-    ids = _limit_per_task(store, list(range(len(store))), d.max_episodes_per_task)
-    train_ids, val_ids = split_episodes(store, d.val_fraction, cfg.train.seed) if len(ids) > 1 else (ids, [])
-    train_ids = [i for i in train_ids if i in set(ids)]
-    val_ids = [i for i in val_ids if i in set(ids)]
+    train_ids, val_ids = split_train_val(store, cfg)
     info = store.info
     spec = ModelSpec(cameras=cams if d.obs == "pixels" else [], action_dim=store.dim("actions"),
                      proprio_dim=store.dim("proprio"), state_dim=store.dim("state"),
@@ -76,7 +96,8 @@ def build(cfg: Config, embed_text: bool = True) -> Built:
     val_s = WindowSampler(store, val_ids, seed=cfg.train.seed + 1, **kw) if val_ids else None
     meta = {"config": to_dict(cfg), "spec": spec.to_dict(), "stats": store.stats,
             "dataset": {"path": str(store.root), "episodes": len(store), "train_episodes": len(train_ids),
-                        "val_episodes": len(val_ids), "val_episode_ids": val_ids, "info": info}}
+                        "val_episodes": len(val_ids), "train_episode_ids": train_ids, "val_episode_ids": val_ids,
+                        "info": info}}
     return Built(store, model, train_s, val_s, meta)
 
 
