@@ -119,3 +119,25 @@ def test_rng_capture_restore_round_trip():
     rng.restore(saved, torch.device("cpu"))
     again = (torch.rand(4), np.random.randn(3), random.random(), random.gauss(0, 1))
     assert torch.equal(first[0], again[0]) and (first[1] == again[1]).all() and first[2:] == again[2:]
+
+
+def test_resume_refuses_what_cannot_resume(toy_dataset, tmp_path, capsys):
+    """`baku train --resume RUN k=v`: one-line errors for a preset, a shape- or data-changing key, or fewer
+    steps than trained; the run is left as it was."""
+    assert cli(["train", "tiny", *_overrides(toy_dataset, tmp_path, "r", 2, "mlp")]) == 0
+    run = str(tmp_path / "r")
+    cases = [(["tiny"], "drop the preset 'tiny'"),
+             (["model.hidden_dim=32"], "model.hidden_dim cannot change on resume (the run was trained with "
+                                       "model.hidden_dim=64)"),
+             (["data.val_fraction=0.2"], "data.val_fraction cannot change on resume"),
+             (["train.seed=3"], "train.seed cannot change on resume"),
+             (["train.steps=1"], "train.steps=1 is below the 2 steps")]
+    for args, msg in cases:
+        capsys.readouterr()
+        assert cli(["train", "--resume", run, *args]) == 2, args
+        assert msg in capsys.readouterr().err, args
+    assert read_meta(run)["step"] == 2
+    # What may change: where the data is, how it is loaded, the step budget, logging.
+    assert cli(["train", "--resume", run, f"data.path={toy_dataset}", "data.num_workers=0", "train.steps=3",
+                "train.log_every=1"]) == 0
+    assert read_meta(run)["step"] == 3
