@@ -45,7 +45,7 @@ def _obs() -> dict:
             "proprio": np.zeros(4, np.float32), "instruction": "reach the red cube"}
 
 
-def test_wss_round_trip_with_a_ca_file_or_a_context(tls_server, cert):
+def test_wss_round_trip_with_a_ca_file_or_a_context(tls_server, cert, monkeypatch):
     assert tls_server.url.startswith("wss://localhost:")
     with PolicyClient(tls_server.url, token=TOKEN, timeout=20, ca_file=str(cert[0])) as c:
         assert c.infer(_obs())["action"].shape == (3,)
@@ -53,6 +53,8 @@ def test_wss_round_trip_with_a_ca_file_or_a_context(tls_server, cert):
     with PolicyClient(tls_server.url.replace("localhost", "127.0.0.1"), token=TOKEN, timeout=20,
                       ssl_context=ctx) as c:  # the certificate names the IP address too
         assert c.ping() >= 0
+    monkeypatch.setenv("BAKU_SERVE_CA", str(cert[0]))  # what `baku record --url wss://...` relies on
+    assert PolicyClient(tls_server.url, token=TOKEN, timeout=20).ping() >= 0
     with pytest.raises(PolicyError) as e:  # TLS does not replace the token
         PolicyClient(tls_server.url, token="wrong", timeout=20, ca_file=str(cert[0]))
     assert e.value.code in ("unauthorized", "rate_limited")

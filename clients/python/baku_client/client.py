@@ -21,6 +21,7 @@ Typical use::
 from __future__ import annotations
 
 import inspect
+import os
 import ssl
 import time
 from typing import Any
@@ -61,8 +62,8 @@ class PolicyClient:
 
     url: ``ws://host:port``, or ``wss://host:port`` for a server run with ``--tls-cert`` (use it
     whenever a token crosses a network); token: the server's shared secret (``--token``) or None.
-    ca_file: PEM file of the CA (or the self-signed certificate) to trust for ``wss://``;
-    ssl_context: a client ``ssl.SSLContext`` instead (default: the system's trusted CAs).
+    ca_file: PEM file of the CA (or the self-signed certificate) to trust for ``wss://`` (default:
+    $BAKU_SERVE_CA if set); ssl_context: a client ``ssl.SSLContext`` instead (default: the system's CAs).
     timeout: seconds to wait for each reply; connect_timeout: seconds to open a connection.
     jpeg_quality: compress camera frames as JPEG (needs Pillow) or None to send raw uint8.
     """
@@ -76,6 +77,8 @@ class PolicyClient:
             raise ValueError(f"ca_file/ssl_context need a wss:// url, got {url!r}")
         if ca_file and ssl_context:
             raise ValueError("give ca_file or ssl_context, not both")
+        if url.startswith("wss://") and not (ca_file or ssl_context):
+            ca_file = os.environ.get("BAKU_SERVE_CA") or None  # e.g. for `baku record --url wss://...`
         self.ssl_context = ssl.create_default_context(cafile=str(ca_file)) if ca_file else ssl_context
         self.url, self.token = url, token
         self.timeout, self.connect_timeout = float(timeout), float(connect_timeout)
