@@ -85,7 +85,7 @@ async def _flood(url: str, stats) -> tuple[dict, dict]:
         except Exception:  # noqa: BLE001
             counts["refused"] = counts.get("refused", 0) + 1
 
-    gate = asyncio.Semaphore(MAX_PENDING // 2)  # hellos in waves, so that they meet the session cap, not the pending one
+    gate = asyncio.Semaphore(MAX_PENDING // 2)  # hellos in waves: they meet the session cap, not the pending one
 
     async def gated_hello():
         async with gate:
