@@ -108,3 +108,61 @@ def test_kmeans_is_blocked_and_finds_clusters():
     full, _ = assign(torch.from_numpy(pts), centers)
     blocked, _ = assign(torch.from_numpy(pts), centers, block=7)  # tiny blocks give the same answer
     assert torch.equal(full, blocked)
+
+
+# ----------------------------------------------------------------------------------------------
+# Learnable toy: every head fits a conditional mapping (the chunk depends on the condition).
+TOY_STEPS = {"mlp": 150, "gmm": 200, "bet": 250, "vqbet": 200, "diffusion": 400}
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_each_head_learns_a_conditional_mapping(name):
+    """Four conditions (features = a condition code + noise), each with its own target chunk in [-0.8, 0.8].
+    After a few hundred fp32 steps the head's default inference (sampling, for the multimodal heads) must
+    give the right condition's chunk (nearest of the four) for >= 90% of inputs, where a head that ignores
+    its input gets ~25%, and land at under half the error of the best condition-blind answer (measured:
+    mlp 0.03, gmm 0.05, bet 0.10, vqbet 0.02, diffusion 0.32 of it; 98-100% right, bet 95%)."""
+    g = torch.Generator().manual_seed(0)
+    codes = torch.randn(4, D, generator=g)
+    chunks = torch.rand(4, Q * A, generator=g) * 1.6 - 0.8
+
+    def draw(n: int):
+        c = torch.randint(0, 4, (n,), generator=g)
+        return codes[c] + 0.1 * torch.randn(n, D, generator=g), chunks[c], c
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(head_hidden=32 if name == "diffusion" else 64, head_layers=2, bet_bins=8,
+                      vqbet_vqvae_steps=300, vqbet_vqvae_batch=256)
+    head = HEADS[name](D, A, Q, cfg)
+    if head.needs_fit():
+        _, x, _ = draw(1024)
+        head.fit(x.numpy(), np.ones((1024, Q), bool), log=lambda s: None)
+    opt = torch.optim.Adam([p for p in head.parameters() if p.requires_grad], lr=3e-3)
+    mask = torch.ones(64, 1, Q, dtype=torch.bool)
+    for _ in range(TOY_STEPS[name]):
+        feat, target, _ = draw(64)
+        loss = head.loss(feat[:, None], target[:, None], mask)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    head.eval()
+    feat, target, c = draw(256)
+    with torch.no_grad():
+        pred = head.predict(feat[:, None])[:, 0]
+    right = float(((pred[:, None] - chunks[None]).abs().mean(-1).argmin(-1) == c).float().mean())
+    err = (pred - target).abs().mean()
+    blind = (chunks.mean(0) - target).abs().mean()  # the mean chunk: the best condition-blind answer (in L2)
+    assert right >= 0.9 and err < 0.5 * blind, f"{name}: {right:.0%} right, error {float(err):.3f} vs " \
+                                                 f"condition-blind {float(blind):.3f}"
+
+
+def test_head_sizes_match_the_reference_at_the_libero_config():
+    """Width 256, A = 7, q = 10 (the reference's analytic counts): GMM's shared trunk is three Linear layers
+    (0.38M), VQ-BeT's three separate MLPs (0.92M trainable + the frozen VQ-VAE); the MLP head 149,574.
+    BeT differs on purpose: one offset per bin (docs/heads.md)."""
+    cfg = ModelConfig()
+    n = {}
+    for name in ("mlp", "gmm", "vqbet"):
+        head = HEADS[name](256, 7, 10, cfg)
+        n[name] = sum(p.numel() for p in head.parameters() if p.requires_grad)
+    assert n == {"mlp": 149_574, "gmm": 378_561, "vqbet": 916_960}

@@ -118,14 +118,62 @@ def test_scripted_recording_writes_episodes_with_instructions(tmp_path):
     assert ep.images["front"].shape[1:] == (32, 32, 3) and len(ep.actions) == len(ep.proprio) > 5
 
 
-def test_realtime_controller_thread_runs_at_100hz():
+class _FakeClock:
+    """time.perf_counter / time.sleep on a virtual clock, for the controller loop; stops it at ``until``."""
+
+    def __init__(self, robot: SimArm, until: float):
+        self.now, self.until, self.robot, self.sleeps = 0.0, until, robot, []
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def advance(self, d: float) -> None:
+        self.now += d
+        if self.now >= self.until:
+            self.robot._stop.set()
+
+    def sleep(self, d: float) -> None:
+        self.sleeps.append(d)
+        self.advance(d)
+
+
+@pytest.mark.parametrize("first_tick_s,ticks", [(0.003, 30), (0.045, 27)])
+def test_realtime_controller_keeps_absolute_deadlines_and_skips_when_late(monkeypatch, first_tick_s, ticks):
+    """The 100 Hz controller on a virtual clock, each tick taking 3 ms of work: ticks still come every
+    10 ms (absolute deadlines, no drift: 30 in 0.3 s). After one 45 ms tick it carries on from there
+    instead of bursting through the 4 missed deadlines (27 ticks, a loop that catches up runs 30). No
+    wall-clock rate is asserted: shared CI cores make those flaky; timing lives in benchmarks."""
+    import baku.robots.sim_arm as sim
+
+    robot = SimArm(**SMALL)  # not realtime: the controller loop is driven here, in this thread
+    robot.reset(seed=0)
+    clock = _FakeClock(robot, until=0.3 - 1e-9)
+    real_tick, n0 = robot._control_tick, robot.ticks
+
+    def tick(dt):
+        real_tick(dt)
+        clock.advance(first_tick_s if robot.ticks - n0 == 1 else 0.003)
+
+    monkeypatch.setattr(sim, "time", clock)
+    monkeypatch.setattr(robot, "_control_tick", tick)
+    robot._run_controller()
+    assert robot.ticks - n0 == ticks
+    assert clock.sleeps == pytest.approx([0.007] * (ticks - (first_tick_s > 0.01)))  # one sleep per on-time tick
+
+
+def test_realtime_controller_thread_moves_the_arm_by_itself():
+    """With realtime=True the controller is a thread: the arm reaches a sent target without any further
+    call from the policy loop (we only wait, with a generous deadline, never assert a rate)."""
     robot = SimArm(**SMALL, realtime=True)
     try:
-        robot.reset(seed=0)
-        t0, n0 = time.perf_counter(), robot.ticks
-        time.sleep(0.3)
-        rate = (robot.ticks - n0) / (time.perf_counter() - t0)
-        assert 50 < rate <= 110, rate  # shared CI cores: allow slack below 100
+        before = robot.reset(seed=0).proprio[:3].copy()
+        n0 = robot.ticks
+        robot.send_action(np.array([0.02, 0, 0, 0, 0, 0, 0], np.float32))
+        deadline = time.monotonic() + 30
+        while robot._traj is not None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert robot._traj is None and robot.ticks - n0 >= 10  # one policy step = 10 control ticks
+        assert np.allclose(robot.observe().proprio[:3] - before, [0.02, 0, 0], atol=1e-6)
     finally:
         robot.close()
 
@@ -189,7 +237,10 @@ def test_end_to_end_server_and_robot_in_separate_processes(sim_checkpoint, tmp_p
         assert denied.returncode == 2 and "unauthorized" in denied.stderr, denied.stderr
     loop = summary["loop"]
     assert loop["steps"] == 8 and loop["hz"] == 10.0
-    assert 7.0 < loop["achieved_hz"] <= 10.5, loop  # paced at 10 Hz, not as fast as possible
-    assert loop["latency_p50_ms"] < 100, loop
+    # Paced on the 10 Hz grid, not as fast as possible: the 7 intervals span at least 7 (+ missed) periods,
+    # less the first step's lateness. A lower bound on time, so a loaded machine cannot break it.
+    span = (loop["steps"] - 1) / loop["achieved_hz"]
+    assert span >= (loop["steps"] - 1 + loop["missed_deadlines"]) / 10.0 - loop["jitter_max_ms"] / 1e3 - 1e-6, loop
+    assert loop["latency_p50_ms"] > 0 and loop["overruns"] >= 0, loop  # reported; its size is a benchmark
     store = EpisodeStore(tmp_path / "rollouts")  # deployment rollouts are recorded too
     assert len(store) == 1 and len(store.episode(0).actions) == 8
