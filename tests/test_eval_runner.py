@@ -74,6 +74,8 @@ def test_eval_in_worker_processes_with_last_step_rule(mw_checkpoint):
     rows = res["tasks"]["drawer-close-v3"]["episodes_detail"]
     assert [r["length"] for r in rows] == [6, 6]  # 'last' always runs the full horizon
     assert all(r["success"] == r["success_last"] for r in rows)
+    assert all(r["success_any"] or not r["success_last"] for r in rows)  # success at the last step is a step
+    assert set(res["by_rule"]) == {"any", "last"} and res["by_rule"]["last"] == res["mean"]
     assert res["timing"]["workers"] == 2 and res["timing"]["env_steps"] == 12
 
 

@@ -93,12 +93,15 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print) -> 
             from baku.eval.runner import evaluate_checkpoint
 
             ev_dir = out / f"{group}-{i}-eval"
-            if done >= cfg.train.steps and (ev_dir / "results.json").exists():
-                res = json.loads((ev_dir / "results.json").read_text())
-            else:
+            rule = eval_kw.get("success", "any")
+            res = json.loads((ev_dir / "results.json").read_text()) if done >= cfg.train.steps and (
+                ev_dir / "results.json").exists() else None
+            if res is None or res.get("success_rule", "any") != rule:  # reuse only an evaluation under this rule
                 res = evaluate_checkpoint(run_dir, out=ev_dir, **eval_kw)
             entry.update({"success": res["mean"]["rate"], "ci95": res["mean"]["ci95"],
-                          "episodes": res["mean"]["episodes"]})
+                          "episodes": res["mean"]["episodes"], "success_rule": rule,
+                          "by_rule": {k: {"rate": v["rate"], "ci95": v["ci95"]}
+                                      for k, v in (res.get("by_rule") or {}).items()}})
         results["rows"].append(entry)
         (out / f"ablation_{group}.json").write_text(json.dumps(results, indent=2))
     (out / f"ablation_{group}.md").write_text(markdown(results))
@@ -112,11 +115,22 @@ def _previous(prev: dict, i: int, key: str, default):
 
 
 def markdown(results: dict) -> str:
+    evaluated = [r for r in results["rows"] if "success" in r]
+    rule = evaluated[0].get("success_rule", "any") if evaluated else "any"
+    # Rule `last` ran every episode to its horizon: both rules' columns, from the same episodes.
+    both = bool(evaluated) and all(len(r.get("by_rule") or {}) > 1 for r in evaluated)
+    cols = ["any", "last"] if both else [rule]
     lines = [f"Ablation **{results['group']}** on {results['suite']} ({results['steps']} steps, dataset "
-             f"`{results['dataset']}`), one run per row, everything else fixed.", "",
-             "| variant | success (95% CI) | paper | train time |", "|---|---|---|---|"]
+             f"`{results['dataset']}`), one run per row, everything else fixed; success rule `{rule}`"
+             + (" (both rules given, from the same episodes)." if both else "."), "",
+             "| variant | " + " | ".join(f"success `{c}` (95% CI)" for c in cols) + " | paper | train time |",
+             "|---|" + "---|" * len(cols) + "---|---|"]
     for r in results["rows"]:
-        ours = "—" if "success" not in r else f"{r['success']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
+        cells = []
+        for c in cols:
+            v = (r.get("by_rule") or {}).get(c) or ({"rate": r["success"], "ci95": r["ci95"]} if "success" in r
+                                                      else None)
+            cells.append("—" if v is None else f"{v['rate']:.2f} [{v['ci95'][0]:.2f}, {v['ci95'][1]:.2f}]")
         paper = "—" if r["paper"] is None else f"{r['paper']:.2f}"
-        lines.append(f"| {r['label']} | {ours} | {paper} | {r['train_s'] / 60:.1f} min |")
+        lines.append(f"| {r['label']} | " + " | ".join(cells) + f" | {paper} | {r['train_s'] / 60:.1f} min |")
     return "\n".join(lines) + "\n"

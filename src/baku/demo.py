@@ -42,6 +42,9 @@ class DemoConfig:
     image_size: int = 84
     workers: int = 1
     videos: int = 2
+    success: str = "any"
+    """Evaluation success rule (``baku.eval.outcome``); ``last`` runs every episode to its horizon and
+    reports both rules."""
     overrides: tuple[str, ...] = ()
     progress: bool = True
 
@@ -97,7 +100,7 @@ def run_demo(dc: DemoConfig) -> dict:
     if report.exists():
         shutil.rmtree(report)  # a re-run re-evaluates; stale videos would mislead
     ecfg = EvalConfig(tasks=None, episodes=dc.episodes, workers=max(1, dc.workers), videos=dc.videos,
-                      out=str(report), progress=dc.progress)
+                      success=dc.success, out=str(report), progress=dc.progress)
     results = _stage("evaluate", timings, lambda: evaluate_policy(policy, ecfg))
     files = write_report(results, report)
     (report / "config.json").write_text((run_dir / "config.json").read_text())
@@ -106,7 +109,8 @@ def run_demo(dc: DemoConfig) -> dict:
     summary = {"report": str(report), "run": str(run_dir), "dataset": str(data), "tasks": results["tasks"] and
                list(results["tasks"]), "demos_per_task": dc.demos, "train_steps": trained_steps(run_dir),
                "batch_size": dc.batch_size, "mean_success": results["mean"]["rate"],
-               "mean_ci95": results["mean"]["ci95"],
+               "mean_ci95": results["mean"]["ci95"], "success_rule": results["success_rule"],
+               "by_rule": {k: {"rate": v["rate"], "ci95": v["ci95"]} for k, v in results["by_rule"].items()},
                "per_task": {t: r["rate"] for t, r in results["tasks"].items()}, "timings_s": timings,
                "wall_s": wall, "expert_success": {t: s["success_rate"] for t, s in collected["expert"].items()},
                "files": {**files, "training_curve": curve, "config": str(report / "config.json")},
@@ -127,9 +131,15 @@ def _precision(s: dict) -> str:
 def _summary_md(s: dict, results: dict) -> str:
     lo, hi = s["mean_ci95"]
     t = s["timings_s"]
+    from baku.eval.outcome import RULE_TEXT
+
+    rule = s.get("success_rule", "any")
+    other = [f"rule `{k}` {v['rate']:.2f} ({v['ci95'][0]:.2f}-{v['ci95'][1]:.2f})"
+             for k, v in (s.get("by_rule") or {}).items() if k != rule]
     lines = ["# baku demo: BAKU on Meta-World from pixels", "",
              f"**Mean success {s['mean_success']:.2f}** (95% Wilson CI {lo:.2f}-{hi:.2f}) over "
-             f"{len(s['tasks'])} tasks x {results['episodes_per_task']} episodes.", "",
+             f"{len(s['tasks'])} tasks x {results['episodes_per_task']} episodes, success rule `{rule}` "
+             f"({RULE_TEXT[rule]})" + (f"; from the same episodes, {', '.join(other)}" if other else "") + ".", "",
              f"- demonstrations: {s['demos_per_task']} per task from Meta-World's scripted experts "
              f"(the paper: 35 from RL experts), 84x84 pixels, fast render setting",
              f"- training: {s['train_steps']} steps at batch {s['batch_size']} (the paper: 600k), the paper's "

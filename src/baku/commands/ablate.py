@@ -18,6 +18,9 @@ def add_parser(sub) -> None:
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task")
     p.add_argument("--tasks", default=None, help="evaluate on these tasks (default: the training tasks)")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--success", choices=["any", "last"], default="any",
+                   help="evaluation success rule (see baku eval --help); last also reports any, from the same "
+                        "episodes")
     p.add_argument("--no-eval", action="store_true", help="train only (for suites without a simulator here)")
     p.set_defaults(func=run)
 
@@ -32,7 +35,7 @@ def run(args) -> int:
     base = apply_overrides(preset(args.preset), list(args.overrides))
     out = Path(args.out or f"runs/ablate-{args.group}-{time.strftime('%Y%m%d-%H%M%S')}")
     eval_kw = None if args.no_eval else {"tasks": args.tasks, "episodes": args.episodes, "workers": args.workers,
-                                          "videos": 0}
+                                          "videos": 0, "success": args.success}
     res = run_group(args.group, base, out, eval_kw)
     from baku.ablate import markdown
 

@@ -23,6 +23,9 @@ def add_parser(sub) -> None:
     p.add_argument("--episodes", type=int, default=d.episodes, help="evaluation episodes per task")
     p.add_argument("--workers", type=int, default=d.workers, help="collection/evaluation worker processes")
     p.add_argument("--videos", type=int, default=d.videos, help="videos per task")
+    p.add_argument("--success", choices=["any", "last"], default=d.success,
+                   help="evaluation success rule (see baku eval --help); last also reports any, from the same "
+                        "episodes")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("overrides", nargs="*", help="extra training config overrides (section.key=value)")
     p.set_defaults(func=run)
@@ -35,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from baku.suites.render import RenderBackendError
 
     dc = DemoConfig(out=args.out, tasks=args.tasks, demos=args.demos, steps=args.steps, batch_size=args.batch_size,
-                    episodes=args.episodes, workers=args.workers, videos=args.videos,
+                    episodes=args.episodes, workers=args.workers, videos=args.videos, success=args.success,
                     overrides=tuple(args.overrides), progress=not args.no_progress)
     try:
         s = run_demo(dc)
@@ -44,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
     lo, hi = s["mean_ci95"]
     print()
     print(f"report: {s['report']}")
-    print(f"mean success {s['mean_success']:.2f} (95% CI {lo:.2f}-{hi:.2f}) over {len(s['tasks'])} tasks; "
+    print(f"mean success {s['mean_success']:.2f} (95% CI {lo:.2f}-{hi:.2f}, rule {s['success_rule']}) over "
+          f"{len(s['tasks'])} tasks; "
           + ", ".join(f"{t.removesuffix('-v3')} {r:.1f}" for t, r in s["per_task"].items()))
     print(f"wall time {s['wall_s'] / 60:.1f} min (" + ", ".join(f"{k} {v:.0f} s" for k, v in s["timings_s"].items())
           + ")")

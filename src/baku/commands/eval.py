@@ -22,8 +22,10 @@ def add_parser(sub) -> None:
     p.add_argument("--horizon", type=int, default=0, help="episode length for every task (default: per task, "
                                                           "125 or 175)")
     p.add_argument("--success", choices=["any", "last"], default="any",
-                   help="any: success at any step ends the episode as a success (default); last: success at the "
-                        "final step of the full horizon")
+                   help="any: success at any step ends the episode as a success (default, Meta-World's own "
+                        "rule); last: success at the final step of the full horizon (the authors' eval script). "
+                        "last runs every episode to its horizon (more env steps and time: see docs/metaworld.md) "
+                        "and reports both rules from the same episodes")
     p.add_argument("--seed-offset", type=int, default=0, help="start at evaluation seed 1e9 + OFFSET")
     p.add_argument("--ensemble", choices=["exp", "open_loop", "first"], default=None,
                    help="override the checkpoint's temporal-ensembling mode")
@@ -61,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     files = write_report(results, out)
     if args.json:
         print(json.dumps({k: v for k, v in results.items() if k != "tasks"} | {
-            "tasks": {t: {k: r[k] for k in ("successes", "episodes", "rate", "ci95")}
+            "tasks": {t: {k: r[k] for k in ("successes", "episodes", "rate", "ci95", "by_rule")}
                       for t, r in results["tasks"].items()}}, indent=1))
     else:
         print(Path(files["markdown"]).read_text())

@@ -3,7 +3,9 @@
 The trainer calls ``BackgroundEval.maybe_start(step, checkpoint)`` after writing a
 checkpoint and ``BackgroundEval.poll()`` at each log step; ``poll`` returns finished
 results as flat log rows (``eval_success``, ``eval_ci_low``, ``eval_ci_high``,
-``eval_success/<task>``) for the step they were evaluated at. At most one evaluation runs
+``eval_success/<task>``, under the run's success rule ``eval_success_rule``; with rule
+``last`` also ``eval_success_any`` and ``eval_success_last`` from the same episodes) for the
+step they were evaluated at. At most one evaluation runs
 at a time; a checkpoint that arrives while one runs is skipped (the next one is taken).
 
 The child is ``python -m baku eval CKPT --json ...`` with 1 torch thread and in-process envs,
@@ -22,10 +24,10 @@ from pathlib import Path
 
 class BackgroundEval:
     def __init__(self, run_dir: str | os.PathLike, every: int, tasks: str = "", episodes: int = 2,
-                 videos: int = 0, workers: int = 0, horizon: int = 0):
+                 videos: int = 0, workers: int = 0, horizon: int = 0, success: str = "any"):
         self.run_dir, self.every = Path(run_dir), int(every)
         self.tasks, self.episodes, self.videos, self.workers = tasks, episodes, videos, workers
-        self.horizon = horizon
+        self.horizon, self.success = horizon, success
         self._proc: subprocess.Popen | None = None
         self._step = -1
         self._out: Path | None = None
@@ -37,7 +39,7 @@ class BackgroundEval:
         self._out = self.run_dir / "evals" / f"step_{step:08d}"
         cmd = [sys.executable, "-m", "baku", "eval", str(checkpoint), "--episodes", str(self.episodes),
                "--videos", str(self.videos), "--workers", str(self.workers), "--threads", "1", "--out",
-               str(self._out), "--no-progress", "--json"]
+               str(self._out), "--success", self.success, "--no-progress", "--json"]
         if self.tasks:
             cmd += ["--tasks", self.tasks]
         if self.horizon:
@@ -75,6 +77,9 @@ class BackgroundEval:
 def to_log_row(results: dict, step: int) -> dict:
     m = results["mean"]
     row = {"eval_step": step, "eval_success": m["rate"], "eval_ci_low": m["ci95"][0], "eval_ci_high": m["ci95"][1],
-           "eval_episodes": m["episodes"]}
+           "eval_episodes": m["episodes"], "eval_success_rule": results.get("success_rule", "any")}
+    by_rule = results.get("by_rule") or {}
+    if len(by_rule) > 1:  # the episodes ran to the horizon: both rules, from the same episodes
+        row.update({f"eval_success_{k}": v["rate"] for k, v in by_rule.items()})
     row.update({f"eval_success/{t}": r["rate"] for t, r in results["tasks"].items()})
     return row

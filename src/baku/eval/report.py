@@ -52,24 +52,35 @@ def _pct(x: float) -> str:
     return f"{100 * x:.0f}%"
 
 
+def _cell(r: dict, bold: bool = False) -> str:
+    """``k/n (p%) [lo-hi%]`` of a summary."""
+    b = "**" if bold else ""
+    lo, hi = r["ci95"]
+    return f"{b}{r['successes']}/{r['episodes']} ({_pct(r['rate'])}){b} [{_pct(lo)}-{_pct(hi)}]"
+
+
 def markdown(results: dict) -> str:
-    m = results["mean"]
+    from baku.eval.outcome import RULE_TEXT
+
+    m, rule = results["mean"], results["success_rule"]
+    # Both rules' columns when the episodes ran to the horizon (rule `last`), else the deciding one.
+    rules = list(results.get("by_rule") or {rule: m})
     lines = [f"# Evaluation: {results['suite']}, checkpoint step {results.get('step')}", "",
              f"- checkpoint: `{results.get('checkpoint')}`",
              f"- {results['episodes_per_task']} episodes per task, {results['seeds']}",
-             f"- success rule: `{results['success_rule']}` "
-             f"({'success at any step, episode ends there' if results['success_rule'] == 'any' else 'success at the final step of the horizon'})",
+             f"- success rule: `{rule}` ({RULE_TEXT[rule]})"
+             + ("; every episode ran to its horizon, so both rules are given, from the same episodes"
+                if len(rules) > 1 else ""),
              f"- render setting: `{results['render']}`, {results['image_size']}x{results['image_size']} pixels, "
              f"ensembling `{results.get('ensemble')}`", "",
-             "| task | instruction | success | 95% CI (Wilson) | mean length | horizon |",
-             "|---|---|---|---|---|---|"]
+             "| task | instruction | " + " | ".join(f"success `{r}` (95% Wilson CI)" for r in rules)
+             + " | mean length | horizon |", "|---|---|" + "---|" * len(rules) + "---|---|"]
     for t, r in results["tasks"].items():
-        lo, hi = r["ci95"]
-        lines.append(f"| {t} | {r['instruction']} | {r['successes']}/{r['episodes']} ({_pct(r['rate'])}) | "
-                     f"{_pct(lo)}-{_pct(hi)} | {r['mean_length']:.0f} | {r['horizon']} |")
-    lo, hi = m["ci95"]
-    lines.append(f"| **mean** | | **{m['successes']}/{m['episodes']} ({_pct(m['rate'])})** | "
-                 f"**{_pct(lo)}-{_pct(hi)}** | | |")
+        by = r.get("by_rule") or {rule: r}
+        lines.append(f"| {t} | {r['instruction']} | " + " | ".join(_cell(by[x]) for x in rules)
+                     + f" | {r['mean_length']:.0f} | {r['horizon']} |")
+    by = results.get("by_rule") or {rule: m}
+    lines.append("| **mean** | | " + " | ".join(_cell(by[x], bold=True) for x in rules) + " | | |")
     tm = results.get("timing", {})
     if tm:
         lines += ["", f"Evaluation took {tm['wall_s']:.0f} s after {tm.get('startup_s', 0):.0f} s of start-up: "
@@ -86,16 +97,21 @@ def bar_chart(results: dict, path: str | os.PathLike) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = list(results["tasks"])
-    rates = np.array([results["tasks"][t]["rate"] for t in tasks])
-    ci = np.array([results["tasks"][t]["ci95"] for t in tasks]).reshape(-1, 2)
-    err = np.stack([rates - ci[:, 0], ci[:, 1] - rates])
-    fig, ax = plt.subplots(figsize=(max(4.0, 0.42 * len(tasks) + 1.5), 4.2))
+    tasks, rule = list(results["tasks"]), results.get("success_rule", "any")
+    rules = [x for x in ("any", "last") if x in (results.get("by_rule") or {})] or [rule]
+    fig, ax = plt.subplots(figsize=(max(4.0, (0.3 + 0.12 * len(rules)) * len(tasks) + 1.5), 4.2))
     x = np.arange(len(tasks))
-    ax.bar(x, rates, color="#4C78A8", yerr=err, capsize=3, ecolor="#333333")
+    width = 0.8 / len(rules)
+    for i, (name, color) in enumerate(zip(rules, ("#9ECAE9", "#4C78A8") if len(rules) > 1 else ("#4C78A8",))):
+        per = [(results["tasks"][t].get("by_rule") or {rule: results["tasks"][t]})[name] for t in tasks]
+        rates = np.array([r["rate"] for r in per])
+        ci = np.array([r["ci95"] for r in per]).reshape(-1, 2)
+        err = np.stack([rates - ci[:, 0], ci[:, 1] - rates])
+        ax.bar(x + (i - (len(rules) - 1) / 2) * width, rates, width=width, color=color, yerr=err, capsize=3,
+               ecolor="#333333", label=f"success rule `{name}`" if len(rules) > 1 else None)
     mean = results["mean"]
     ax.axhline(mean["rate"], color="#E45756", linestyle="--",
-               label=f"mean {mean['rate']:.2f} [{mean['ci95'][0]:.2f}, {mean['ci95'][1]:.2f}]")
+               label=f"mean ({rule}) {mean['rate']:.2f} [{mean['ci95'][0]:.2f}, {mean['ci95'][1]:.2f}]")
     ax.set_xticks(x, [t.removesuffix("-v3") for t in tasks], rotation=60, ha="right", fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95% Wilson CI)")

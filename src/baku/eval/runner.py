@@ -7,11 +7,12 @@ Protocol (documented in docs/metaworld.md):
   demonstration seed ([0, 1e6)). The same seeds for every checkpoint: paired comparisons.
 - **Horizon.** The task's horizon (Meta-World: the reference's 125 or 175 env steps, one
   policy decision per step), or ``horizon`` for every task.
-- **Success rule.** Meta-World's ``info["success"]`` is recomputed every step (not sticky).
-  ``any`` (default): the episode succeeds if the flag is set at any step, and ends there
-  (Meta-World's own evaluation does this). ``last``: it succeeds only if the flag is set at
-  the final step of the full horizon (what the reference's eval script reads); both flags
-  are recorded per episode whichever rule decides.
+- **Success rule** (``baku.eval.outcome``). Meta-World's ``info["success"]`` is recomputed
+  every step (not sticky). ``any`` (default): the episode succeeds if the flag is set at any
+  step, and ends there (Meta-World's own evaluation does this). ``last``: it succeeds only if
+  the flag is set at the final step of the full horizon (what the authors' eval script
+  reads); every episode runs to its horizon, so the report gives both rules' rates from the
+  same episodes (``by_rule``), the deciding one as ``rate`` / ``mean``.
 - **Render settings** are taken from the training dataset's metadata and cannot differ.
 - **Goal images** (``model.prompt=goal|intermediate_goal``): at each episode start a
   ``baku.goals.GoalProvider`` chooses one held-out demonstration of the task, drawn with the
@@ -34,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from baku.eval.outcome import RULES, EpisodeOutcome, rule_summaries
 from baku.eval.stats import summarize
 from baku.suites.base import SuiteError, eval_seed
 
@@ -97,7 +99,7 @@ def plan(policy, cfg: EvalConfig) -> dict[str, Any]:
         raise SuiteError(f"the checkpoint was not trained on {', '.join(unknown)}; its tasks: {', '.join(trained)}")
     if cfg.episodes < 1:
         raise SuiteError("--episodes must be >= 1")
-    if cfg.success not in ("any", "last"):
+    if cfg.success not in RULES:
         raise SuiteError(f"success rule {cfg.success!r}: choose 'any' or 'last'")
     if not 0 <= cfg.horizon <= 500:
         raise SuiteError("--horizon must be in [1, 500] (Meta-World truncates at 500 steps), or 0 for per-task")
@@ -178,7 +180,8 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                 slot_job.pop(slot, None)
                 return None
             task, k, seed = queue.pop()
-            slot_job[slot] = {"task": task, "k": k, "seed": seed, "t": 0, "any": False, "last": False,
+            slot_job[slot] = {"task": task, "k": k, "seed": seed, "t": 0,
+                              "outcome": EpisodeOutcome(cfg.success, p["horizons"][task]),
                               "video": videos is not None and k < cfg.videos, "frames": []}
             if goals is not None:  # the episode's demonstration, drawn from its evaluation seed
                 slot_job[slot]["goal_episode"] = goals.reset(slot, task, seed=seed)
@@ -203,13 +206,11 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                     j = slot_job[slot]
                     if j["video"]:
                         j["frames"].append(next(iter(obs["images"].values())))
-                    if j["t"] > 0:  # a step reply (resets report ok=False)
+                    if j["t"] > 0:  # a step reply (a reset's ok is not a step's flag)
                         env_steps += 1
-                        j["any"] |= ok
-                        j["last"] = ok
-                    horizon = p["horizons"][j["task"]]
-                    if j["t"] >= horizon or (cfg.success == "any" and j["any"]):
-                        _finish(j, cfg, results, videos)
+                        j["outcome"].record(ok)
+                    if j["outcome"].done:
+                        _finish(j, results, videos)
                         bar.update(1)
                         done = sum(len(v) for v in results.values())
                         bar.set_postfix(success=f"{sum(r['success'] for v in results.values() for r in v) / done:.2f}",
@@ -248,10 +249,10 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     return out
 
 
-def _finish(j: dict, cfg: EvalConfig, results: dict, videos) -> None:
-    success = j["any"] if cfg.success == "any" else j["last"]
-    row = {"episode": j["k"], "seed": j["seed"], "success": bool(success), "success_any": bool(j["any"]),
-           "success_last": bool(j["last"]), "length": j["t"]}
+def _finish(j: dict, results: dict, videos) -> None:
+    outcome = j["outcome"]
+    row = {"episode": j["k"], "seed": j["seed"], **outcome.row()}
+    success = row["success"]
     if "goal_episode" in j:
         row["goal_episode"] = j["goal_episode"]
     if j["video"] and videos is not None and j["frames"]:
@@ -266,12 +267,14 @@ def _collate(policy, p: dict, cfg: EvalConfig, results: dict, wall: float, env_s
         rows = sorted(results[t], key=lambda r: r["episode"])
         per_task[t] = {**summarize([r["success"] for r in rows]), "instruction": p["instructions"][t],
                        "horizon": p["horizons"][t], "mean_length": float(np.mean([r["length"] for r in rows])),
-                       "episodes_detail": rows}
-    everything = [r["success"] for t in p["tasks"] for r in results[t]]
+                       "by_rule": rule_summaries(rows, cfg.success, summarize), "episodes_detail": rows}
+    every_row = [r for t in p["tasks"] for r in results[t]]
+    everything = [r["success"] for r in every_row]
     n_eps = len(everything)
     return {
         "checkpoint": policy.meta.get("path"), "step": policy.meta.get("step"), "suite": p["suite"],
-        "success_rule": cfg.success, "episodes_per_task": cfg.episodes, "render": p["render"],
+        "success_rule": cfg.success, "by_rule": rule_summaries(every_row, cfg.success, summarize),
+        "episodes_per_task": cfg.episodes, "render": p["render"],
         "image_size": p["image_size"], "seeds": f"eval seeds 1e9 + {cfg.seed_offset} + k, k < {cfg.episodes}",
         "ensemble": policy.mode, "tasks": per_task, "mean": summarize(everything),
         "timing": {"wall_s": wall, "env_steps": env_steps, "steps_per_s": env_steps / wall if wall else 0.0,
