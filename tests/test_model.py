@@ -30,6 +30,11 @@ def test_parameter_counts_match_reference():
     # Derived block size: Meta-World needs 3 tokens [lang, pixels, ACT], not 65.
     derived = BakuModel(preset("metaworld"), ModelSpec(cameras=["corner"], action_dim=4), _stats(4))
     assert derived.trunk.block_size == 3 and param_counts(derived)["total"] == 8_506_984 - 62 * 256
+    # The MLP trunk has no use for an action token, so it registers none (an unused parameter stops DDP).
+    mlp = BakuModel(apply_overrides(preset("metaworld"), ["model.trunk=mlp"]),
+                    ModelSpec(cameras=["corner"], action_dim=4), _stats(4))
+    assert mlp.action_token is None and "action_token" not in dict(mlp.named_parameters())
+    assert param_counts(mlp)["action_token"] == 0
 
 
 @pytest.mark.parametrize("opts", [[], ["data.history=3"], ["model.film=false"], ["model.separate_encoders=true"],
@@ -75,3 +80,36 @@ def test_causal_trunk_ignores_future_tokens():
     y[:, 4:] += 1
     assert torch.allclose(g(x)[:, :4], g(y)[:, :4], atol=1e-6)
     assert not torch.allclose(g(x)[:, 4:], g(y)[:, 4:])
+
+
+_HEADS = ["mlp", "gmm", "bet", "vqbet", "diffusion"]
+_OPTIONS = [[], ["model.film=false"], ["model.language=false"], ["model.tokens=concat"], ["model.prompt=goal"],
+            ["model.prompt=intermediate_goal"], ["model.separate_encoders=true"],
+            ["data.history=2", "model.history_loss=last"], ["data.use_proprio=false"], ["data.obs=state"]]
+_MATRIX = ([[f"model.trunk={t}", f"model.head={h}"] for t in ("gpt", "mlp") for h in _HEADS]
+           + [[f"model.trunk={t}", *o] for t in ("gpt", "mlp") for o in _OPTIONS[1:]])
+
+
+@pytest.mark.parametrize("opts", _MATRIX, ids=lambda o: ",".join(x.split(".", 1)[1] for x in o))
+def test_every_registered_parameter_gets_a_gradient(opts):
+    """DDP (without find_unused_parameters) fails on any trainable parameter that takes no part in the loss,
+    as the action token of the MLP trunk once did: one backward must reach every one of them."""
+    cfg = apply_overrides(preset("tiny"), opts)
+    spec = ModelSpec(cameras=["a", "b"], action_dim=3, proprio_dim=2, state_dim=5, image_size=32,
+                     instructions=["x", "y"])
+    stats = _stats(3, 2) | {"state": {k: [0.0] * 5 for k in ("min", "mean")} | {k: [1.0] * 5 for k in ("max", "std")}}
+    if cfg.data.obs == "state":
+        spec.cameras = []
+    torch.manual_seed(0)
+    m = BakuModel(cfg, spec, stats)
+    B, T, q = 3, cfg.data.history, cfg.data.chunk
+    mask = torch.ones(B, T, q, dtype=torch.bool)
+    mask[0, :, -1] = False
+    batch = {"images": torch.randint(0, 255, (B, T, 2, 32, 32, 3), dtype=torch.uint8),
+             "goal_images": torch.randint(0, 255, (B, 2, 32, 32, 3), dtype=torch.uint8),
+             "proprio": torch.randn(B, T, 2), "state": torch.randn(B, T, 5), "instruction": torch.tensor([0, 1, 0]),
+             "actions": torch.rand(B, T, q, 3) * 2 - 1, "action_mask": mask}
+    m.loss(batch)["loss"].backward()
+    missing = [k for k, p in m.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, missing
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.parameters())

@@ -1,11 +1,8 @@
-"""Training end to end on the toy task: instruction following, checkpoint round trip, exact resume, DDP."""
+"""Training end to end on the toy task: instruction following, checkpoint round trip, exact resume (DDP: test_ddp)."""
 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -103,34 +100,6 @@ def test_bad_dataset_is_refused_before_training(toy_dataset, tmp_path):
     np.save(actions, np.zeros((len(a), 5), np.float32))
     with pytest.raises(DatasetError, match="episode 3.*action dimension"):
         train(_cfg(bad, tmp_path, "bad2", 5))
-
-
-@pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed unavailable")
-def test_ddp_two_processes_match_one(toy_dataset, tmp_path):
-    """2 gloo ranks x 8 samples == 1 process x 16 samples (same global batch), within tolerance."""
-    common = [f"data.path={toy_dataset}", f"train.out_dir={tmp_path}", "train.steps=4", "train.batch_size=16",
-              "model.dropout=0.0", "train.precision=fp32", "train.progress=false", "train.threads=1"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517"]
-    r = subprocess.run(torchrun + ["-m", "baku", "train", "tiny", *common, "train.run_name=ddp"], env=env,
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    r = subprocess.run([sys.executable, "-m", "baku", "train", "tiny", *common, "train.run_name=one"], env=env,
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    a, b = load_weights(tmp_path / "ddp"), load_weights(tmp_path / "one")
-    from baku.train.build import build
-
-    torch.manual_seed(0)  # the trainer's initialization
-    init = build(apply_overrides(preset("tiny"), common), embed_text=False).model.state_dict()
-    num = den = 0.0
-    for k in a:
-        if a[k].dtype.is_floating_point and "instr_emb" not in k and "normalizer" not in k:
-            d_ddp, d_one = a[k] - init[k], b[k] - init[k]
-            num += float(((d_ddp - d_one) ** 2).sum())
-            den += float((d_one ** 2).sum())
-    # Same samples, same loss normalization: only float summation order differs. Stated tolerance 1%.
-    assert den > 0 and (num / den) ** 0.5 < 0.01, (num / den) ** 0.5
 
 
 def test_worker_processes_give_the_same_batches_as_the_thread(toy_dataset, tmp_path):

@@ -109,11 +109,15 @@ class WindowSampler:
         return self.episodes[pos], anchors
 
     def batch(self, step: int, batch_size: int, rank: int = 0, world: int = 1) -> Batch:
-        """This rank's shard of global batch ``step`` (global size ``batch_size``)."""
+        """This rank's shard of global batch ``step`` (global size ``batch_size``, divisible by ``world``:
+        the trainer refuses other sizes at start-up, since a remainder would be dropped silently)."""
+        if batch_size % world:
+            raise ValueError(f"a global batch of {batch_size} does not split into {world} equal shards")
         eps, anchors = self.draw(step, batch_size)
         goal_eps = self.draw_goal_episodes(eps, np.random.default_rng([self.seed, step, 1]))
         jitter = self.draw_goal_jitter(len(eps), np.random.default_rng([self.seed, step, 2]))
-        sl = slice(rank * (batch_size // world), (rank + 1) * (batch_size // world))
+        per = batch_size // world
+        sl = slice(rank * per, (rank + 1) * per)
         return self.fetch(eps[sl], anchors[sl], None if goal_eps is None else goal_eps[sl],
                           None if jitter is None else jitter[sl])
 

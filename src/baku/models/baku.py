@@ -20,6 +20,7 @@ from einops import rearrange
 
 from baku.config import Config
 from baku.models.heads import HEADS
+from baku.models.init import init_weights
 from baku.models.mlp import mlp
 from baku.models.normalizer import Normalizer
 from baku.models.resnet_film import FiLMResNet
@@ -72,7 +73,12 @@ class BakuModel(nn.Module):
         self.lang_proj = mlp([TEXT_DIM, R, R]) if self.use_lang else None
         self.proprio_proj = mlp([spec.proprio_dim, R, R]) if self.use_proprio else None
         self.state_proj = mlp([spec.state_dim, R, R]) if self.use_state else None
-        self.action_token = nn.Parameter(torch.randn(1, 1, 1, R))
+        # Only the parameters this configuration uses are registered: DDP (without the slower
+        # find_unused_parameters) fails on a parameter that receives no gradient.
+        if m.trunk == "gpt":
+            self.action_token = nn.Parameter(torch.empty(1, 1, 1, R))
+        else:  # the MLP trunk reads the sensory tokens only
+            self.register_parameter("action_token", None)
         sensory = len(self.cameras) + int(self.use_proprio or self.use_state)
         self.merge = nn.Linear(sensory * R, R) if m.tokens == "concat" else None
         obs_tokens = 1 if self.merge is not None else sensory
@@ -92,15 +98,7 @@ class BakuModel(nn.Module):
         modes = {"actions": d.action_norm, "proprio": d.lowdim_norm, "state": d.lowdim_norm}
         self.normalizer = Normalizer(stats, modes)
         self.register_buffer("instr_emb", torch.zeros(len(spec.instructions), TEXT_DIM))
-        self._init_linear()
-
-    def _init_linear(self):
-        # Orthogonal weights, zero bias, as the authors' weight_init does for every Linear.
-        for mod in self.modules():
-            if isinstance(mod, nn.Linear):
-                nn.init.orthogonal_(mod.weight)
-                if mod.bias is not None:
-                    nn.init.zeros_(mod.bias)
+        init_weights(self)  # every initialization rule, as the reference applies them: baku.models.init
 
     # ------------------------------------------------------------------------------------------
     def encode_images(self, images: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
@@ -193,9 +191,9 @@ def param_counts(model: BakuModel) -> dict[str, int]:
     n = lambda mod: sum(p.numel() for p in mod.parameters()) if mod is not None else 0  # noqa: E731
     counts = {
         "vision": n(model.encoders), "token_merge": n(model.merge), "language": n(model.lang_proj),
-        "proprio": n(model.proprio_proj),
-        "state": n(model.state_proj), "action_token": model.action_token.numel(), "trunk": n(model.trunk),
-        "head": n(model.head),
+        "proprio": n(model.proprio_proj), "state": n(model.state_proj),
+        "action_token": model.action_token.numel() if model.action_token is not None else 0,  # gpt trunk only
+        "trunk": n(model.trunk), "head": n(model.head),
     }
     counts["total"] = sum(counts.values())
     return counts

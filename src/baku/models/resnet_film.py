@@ -68,9 +68,7 @@ class FiLMResNet(nn.Module):
         self.film = nn.ModuleList([nn.Linear(cond_dim, 2 * c) for c in self.widths]) if film else None
         self.pool = SpatialSoftmax(128, 256)
         self.proj = nn.Linear(512, out_dim)
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        # PyTorch's default init here; BakuModel applies the reference's rules (baku.models.init).
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
         x = norm_pool_relu(self.stem[0](x), self.stem[1])

@@ -57,9 +57,7 @@ class Denoiser(nn.Module):
                                            norm_first=True)
         self.decoder = nn.TransformerDecoder(layer, layers)
         self.norm = nn.LayerNorm(width)
-        self.out = nn.Linear(width, action_dim)
-        nn.init.normal_(self.pos, std=0.02)
-        nn.init.normal_(self.mem_pos, std=0.02)
+        self.out = nn.Linear(width, action_dim)  # pos, mem_pos, in_proj: initialized by baku.models.init
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
         h = self.inp(x) + self.pos
@@ -86,12 +84,16 @@ class DiffusionHead(ActionHead):
         xs = rearrange(x, "n (q a) -> n q a", q=self.chunk)
         return rearrange(self.net(xs.to(feat.dtype), t, feat).float(), "n q a -> n (q a)")
 
+    def draw_noise(self, x0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Training noise [N, q*A] and time steps long [N] for chunks x0 [N, q*A], from torch's generator."""
+        noise = torch.randn_like(x0)
+        return noise, torch.randint(0, self.schedule.train_steps, (len(x0),), device=x0.device)
+
     def loss(self, feat, target, mask):
         B, T = feat.shape[:2]
         x0 = fill_masked(target.float(), mask, self.action_dim).reshape(B * T, self.out_dim)
         f = feat.reshape(B * T, -1)
-        noise = torch.randn_like(x0)
-        t = torch.randint(0, self.schedule.train_steps, (B * T,), device=feat.device)
+        noise, t = self.draw_noise(x0)
         eps = self._eps(self.schedule.add_noise(x0, noise, t), t, f)
         mse = masked_mean(((eps - noise) ** 2).reshape(B, T, -1), mask, self.action_dim)
         return {"loss": mse, "eps_mse": mse.detach()}

@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from baku.models.heads.base import masked_mean
+
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float = 2.0,
                weight: torch.Tensor | None = None) -> torch.Tensor:
@@ -21,7 +23,5 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float = 2.0,
     logp = F.log_softmax(logits.float(), dim=-1)
     logp_t = logp.gather(-1, target.long().unsqueeze(-1)).squeeze(-1)
     loss = -((1.0 - logp_t.exp()).clamp_min(0.0) ** gamma) * logp_t
-    if weight is None:
-        return loss.mean()
-    w = weight.to(loss.dtype)
-    return (loss * w).sum() / w.sum().clamp_min(1.0)
+    # The mean over the weighted rows of the global batch (DDP ranks included): heads.base.masked_mean.
+    return masked_mean(loss, torch.ones_like(loss) if weight is None else weight)

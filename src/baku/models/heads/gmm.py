@@ -6,7 +6,7 @@ maps: mode means (tanh, since min/max-normalized targets live in [-1, 1]), per-e
 scales (softplus + ``gmm_min_std``) and mode logits. Each mode is a diagonal Gaussian over
 the q*A chunk vector. The loss is the mixture's negative log-likelihood of the real chunk
 elements only (masked elements are left out of every mode's density, so their values are
-irrelevant), divided by the number of real elements.
+irrelevant), divided by the number of real elements of the global batch.
 
 Inference (``gmm_inference``):
 - ``mode`` (default): the mean of the most likely mode, a chunk that some demonstrator did;
@@ -23,7 +23,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from baku.models.heads.base import ActionHead, register_head
+from baku.models.heads.base import ActionHead, global_mean, register_head
 from baku.models.mlp import mlp
 
 GMM_INFERENCE = ("mode", "sample", "mean")
@@ -67,8 +67,8 @@ class GMMHead(ActionHead):
 
     def loss(self, feat, target, mask):
         lp, logw = self.log_prob(feat, target, mask)
-        n = mask.float().sum() * self.action_dim
-        nll = -lp.sum() / n.clamp_min(1.0)
+        # Per real element of the global batch (DDP ranks included), see heads.base.global_mean.
+        nll = global_mean(-lp.sum(), mask.float().sum() * self.action_dim)
         with torch.no_grad():
             # Effective number of modes in use (exp of the mixture-weight entropy): 1 = collapsed.
             used = torch.exp(-(logw.exp() * logw).sum(-1)).mean()

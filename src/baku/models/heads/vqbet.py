@@ -28,7 +28,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from baku.models.heads.base import register_head
+from baku.models.heads.base import masked_mean, register_head
 from baku.models.heads.bet import BET_INFERENCE, pick
 from baku.models.heads.chunks import fill_masked, fill_masked_np, row_valid
 from baku.models.heads.fitted import FittedHead
@@ -109,8 +109,7 @@ class VQBeTHead(FittedHead):
                 out[f"code{j + 1}_acc"] = ((logits.argmax(-1) == true[..., j]).float() * valid).sum() / \
                     valid.sum().clamp_min(1.0)
         pred = self._chunk_of(true, self._offsets(z))  # offsets of the TRUE codes
-        m = mask.float().repeat_interleave(self.action_dim, dim=-1)
-        l1 = ((pred - target.float()).abs() * m).sum() / m.sum().clamp_min(1.0)
+        l1 = masked_mean((pred - target.float()).abs(), mask, self.action_dim)
         out.update(loss=total + self.offset_weight * l1, offset_l1=l1.detach())
         return out
 
