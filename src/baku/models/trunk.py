@@ -4,6 +4,8 @@ Pre-LayerNorm blocks, tanh-GELU MLP (4x), learned absolute positions, dropout on
 embeddings/attention/residuals, attention through ``scaled_dot_product_attention``.
 8 layers x 4 heads x 256 wide with a 65-entry position table is the reference's
 6,532,096 parameters; here the table is sized from the config (``block_size=0``).
+Initialization is not done here: ``BakuModel`` applies the reference's rules (``baku.models.init``:
+orthogonal Linear layers, positions N(0, 0.02) instead of ``nn.Embedding``'s N(0, 1)).
 """
 
 from __future__ import annotations
