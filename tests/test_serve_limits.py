@@ -266,3 +266,15 @@ def test_error_reply_carries_the_id_when_the_envelope_is_readable(checkpoint):
         with pytest.raises(PolicyUnavailable):
             c.send_raw(b"\x00" * (4 * srv.max_message_bytes))  # over the hard frame limit: connection closed
         c.close()
+
+
+def test_server_embeddings_are_minilm_and_not_kept_by_the_text_encoder():
+    """The server's default encoder is MiniLM (the same vectors training uses) without the encoder's
+    own unbounded per-string cache: the server's LRU is the only place a client's string is kept."""
+    from baku.models import text
+    from baku.serve.instructions import embed_uncached
+
+    v = embed_uncached(["put the mug on the shelf"])
+    assert v.shape == (1, text.TEXT_DIM) and np.isclose(np.linalg.norm(v), 1.0, atol=1e-5)
+    assert "put the mug on the shelf" not in text._cache
+    assert np.allclose(text.embed(["put the mug on the shelf"]), v, atol=1e-6)  # cached path: same vector

@@ -39,6 +39,15 @@ _CONNECT_KW = {k: v for k, v in (("legacy", True), ("proxy", None)) if k in _PAR
 _SSL_KW = "ssl" if "ssl" in _PARAMS else "ssl_context"  # websockets 13 spells it ssl_context
 
 
+def _closed_with_code(e: Exception) -> dict | None:
+    """The server closes with the fatal error's code as the close reason; an error reply made from it when
+    the reply itself was lost in the close (websockets < 14 drops messages buffered before a close)."""
+    reason = getattr(getattr(e, "rcvd", None), "reason", "")
+    if reason in P.FATAL_CODES or reason == "not_ready":
+        return P.error(reason, f"the server closed the connection ({reason})", fatal=True)
+    return None
+
+
 class PolicyError(RuntimeError):
     """The server answered with an error reply; ``code`` is one of ``protocol.ERROR_CODES``."""
 
@@ -219,7 +228,7 @@ class PolicyClient:
             self._last_failure = time.monotonic()
             raise PolicyTimeout(f"no {expect!r} reply from {self.url} within {self.timeout:.2f} s") from None
         except (ConnectionClosed, OSError) as e:
-            reply = self._last_words()
+            reply = self._last_words() or _closed_with_code(e)
             self.close()
             self._last_failure = time.monotonic()
             if reply is None:

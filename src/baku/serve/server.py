@@ -195,9 +195,10 @@ class PolicyServer:
                            "its slot went to a new client (reconnect for a new session)")))
         return self.batcher.open()
 
-    async def _close(self, ws: ServerConnection, e: P.ProtocolError) -> None:
+    async def _close(self, ws: ServerConnection, e: P.ProtocolError, rid: int | None = None) -> None:
+        """Send a fatal error, then close with its code as the close reason."""
         try:
-            await self._error(ws, e, None)
+            await self._error(ws, e, rid)
             await ws.close(1008 if e.code in ("unauthorized", "rate_limited") else 1000, e.code)
         except ConnectionClosed:
             pass
@@ -210,8 +211,8 @@ class PolicyServer:
             try:
                 raw = await asyncio.wait_for(ws.recv(), max(0.0, deadline - time.monotonic()))
             except asyncio.TimeoutError:
-                await self._error(ws, P.ProtocolError("not_ready", f"no hello within {self.handshake_timeout:g} s",
-                                                      fatal=True), None)
+                await self._close(ws, P.ProtocolError("not_ready", f"no hello within {self.handshake_timeout:g} s",
+                                                      fatal=True))
                 return None
             rid = None
             try:
@@ -229,9 +230,10 @@ class PolicyServer:
                     raise P.ProtocolError("server_full", f"the server already serves {self.max_clients} clients, "
                                                          "none of them idle")
             except P.ProtocolError as e:
-                await self._error(ws, e, rid)
-                if e.fatal:
+                if e.fatal:  # the close frame carries the code too (a client may lose the reply in the close)
+                    await self._close(ws, e, rid)
                     return None
+                await self._error(ws, e, rid)
                 continue
             session = Session(self.metadata, slot, peer)
             session.ws = ws
@@ -264,8 +266,7 @@ class PolicyServer:
                 session = await self._handshake(ws)
             finally:
                 self.pending -= 1
-            if session is None:
-                await ws.close(1008, "refused")
+            if session is None:  # refused (and closed) by the handshake
                 return
             while not session.evicted:
                 try:
