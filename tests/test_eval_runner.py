@@ -128,12 +128,15 @@ def test_training_evaluates_in_the_background_and_logs_it(mw_checkpoint, tmp_pat
         "suite=metaworld", f"data.path={data}", "model.image_size=32", "data.use_proprio=false", "train.steps=10",
         "train.batch_size=8", f"train.out_dir={tmp_path}", "train.run_name=run", "train.progress=false",
         "train.log_every=5", "data.val_fraction=0", "train.eval_every=5", "train.eval_episodes=1",
-        "train.eval_horizon=3"])
+        "train.eval_horizon=3", "train.eval_success=last"])
     run = train(cfg)
     rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     evals = {r["step"]: r for r in rows if "eval_success" in r}
     assert 10 in evals, rows  # the final step is always evaluated when due
     assert all(0 <= r["eval_success"] <= 1 and "eval_success/drawer-close-v3" in r for r in evals.values())
+    # the run's rule reaches the child: both rules logged, the deciding one as eval_success
+    assert all(r["eval_success_rule"] == "last" and r["eval_success"] == r["eval_success_last"]
+               and r["eval_success_any"] >= r["eval_success_last"] for r in evals.values()), evals
     assert (run / "evals" / "step_00000010" / "results.json").exists()
     assert max(r["step"] for r in rows if "loss" in r) == 10
 

@@ -207,6 +207,9 @@ class TrainConfig:
     """Episodes per task for evaluation during training."""
     eval_horizon: int = 0
     """Episode horizon for evaluation during training (0 = each task's default)."""
+    eval_success: Literal["any", "last"] = "any"
+    """Success rule for evaluation during training (``baku eval --success``); 'last' runs every episode to
+    its horizon and also logs eval_success_any / eval_success_last from the same episodes."""
     out_dir: str = "runs"
     """Parent folder of run directories."""
     run_name: str = ""

@@ -54,7 +54,8 @@ class EvalConfig:
     horizon: int = 0
     """Episode length for every task (0 = each task's own horizon)."""
     success: str = "any"
-    """'any' (success at any step, episode ends there) or 'last' (success at the final step)."""
+    """'any' (success at any step, episode ends there) or 'last' (success at the final step; every episode
+    runs to its horizon and both rules are reported). See ``baku.eval.outcome``."""
     videos: int = 2
     """Episodes per task saved as MP4 (the first ones; needs ``out``)."""
     seed_offset: int = 0

@@ -266,7 +266,8 @@ def _background_eval(cfg: Config, run_dir: Path, data_suite: str):
     if suite not in SIMULATED:
         raise ConfigError(f"train.eval_every={t.eval_every}: suite {suite!r} has no simulator here; "
                           f"evaluation during training runs for {', '.join(SIMULATED)} (set train.eval_every=0)")
-    return BackgroundEval(run_dir, t.eval_every, t.eval_tasks, t.eval_episodes, horizon=t.eval_horizon)
+    return BackgroundEval(run_dir, t.eval_every, t.eval_tasks, t.eval_episodes, horizon=t.eval_horizon,
+                          success=t.eval_success)
 
 
 def _log_eval(logger: RunLogger, row: dict) -> None:
