@@ -6,7 +6,11 @@ episode, from the held-out (validation) demonstrations of the env's task when th
 and its frames go to the policy as uint8, scaled by the model exactly as in training.
 
 - ``goal``: the demonstration's last frame, for the whole episode.
-- ``intermediate_goal``: at step t, the demonstration's frame min(t + k, L - 1).
+- ``intermediate_goal``: at step t, the demonstration's frame min(t + k, L - 1), k exactly (training
+  jitters it by ``data.goal_jitter``; the reference evaluates with k exactly too).
+
+The policy gets these frames after the instruction (both, as the reference) unless it was trained with
+``model.language=false``.
 """
 
 from __future__ import annotations
