@@ -140,7 +140,7 @@ def ddp_run(toy_dataset, tmp_path_factory):
         while not ctx.join(timeout=5):
             if time.monotonic() > deadline:
                 raise TimeoutError("the 2-rank DDP run did not finish in 600 s")
-    except Exception:
+    except (mp.ProcessRaisedException, mp.ProcessExitedException):
         errors = "\n".join(p.read_text() for p in sorted(out.glob("error-*.txt")))
         raise AssertionError(f"DDP worker failed:\n{errors}") from None
     finally:
