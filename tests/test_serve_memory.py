@@ -22,8 +22,8 @@ from baku_client import protocol as P
 CAMS, SIZE, PDIM, ADIM = ["front"], 32, 4, 3
 MAX_CLIENTS, MAX_PENDING, CACHE = 24, 8, 32
 LONG = 100_000       # characters per long instruction (refused: over max_instruction_chars)
-N_LONG, N_SHORT = 400, 2000
-RSS_BOUND_MB = 30    # unbounded caches would hold >= 2 x 400 x 100 kB = 80 MB of strings alone
+N_LONG, N_SHORT = 600, 2000
+RSS_BOUND_MB = 40    # unbounded caches would hold >= 600 x 100 kB = 60 MB of strings (the old server: twice)
 
 RUNNER = textwrap.dedent('''
     import json, sys, numpy as np
