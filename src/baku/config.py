@@ -100,7 +100,8 @@ class ModelConfig:
     separate_encoders: bool = False
     """One image encoder per camera instead of one shared encoder."""
     language: bool = True
-    """Use the instruction (prompt token + FiLM)."""
+    """Use the instruction (prompt token + FiLM), with goal prompts too, before the goal tokens (the
+    reference's use_language=true); false with model.prompt=goal|intermediate_goal = goal images alone."""
     # --- multimodal heads (baku/models/heads/*) --------------------------------------------------
     gmm_modes: int = 5
     """GMM head: mixture components."""
