@@ -278,3 +278,38 @@ def test_server_embeddings_are_minilm_and_not_kept_by_the_text_encoder():
     assert v.shape == (1, text.TEXT_DIM) and np.isclose(np.linalg.norm(v), 1.0, atol=1e-5)
     assert "put the mug on the shelf" not in text._cache
     assert np.allclose(text.embed(["put the mug on the shelf"]), v, atol=1e-6)  # cached path: same vector
+
+
+@pytest.mark.parametrize("mode", ["exp", "open_loop"])
+def test_batched_non_finite_row_fails_alone(checkpoint, mode):
+    """Two robots in one forward, one with proprio 1e30: only that one fails, and its slot is as before
+    (ensembling and open-loop chunk execution alike); the other robot's action is the one it gets alone."""
+    from baku.policy import Policy
+    from baku.serve.batcher import BatchedPolicy
+    from baku.serve.protocol import ProtocolError
+    from baku.serve.session import Session
+
+    pol = Policy.from_checkpoint(checkpoint, ensemble=mode)
+    bp = BatchedPolicy(pol, max_sessions=3)
+    try:
+        slots = [bp.open() for _ in range(3)]
+        sess = [Session(pol.describe(), s) for s in slots]
+        dec = lambda s, o: s.decode(P.unpack(P.pack(P.encode_obs(o))))  # noqa: E731
+        good, bad = obs(5), obs(6, proprio=np.full(PDIM, 1e30, np.float32))
+        # Ensembling: one step first, so there is state to spoil. Open loop: the bad request must be a re-plan
+        # (mid-chunk its input is not used at all), i.e. the first of an episode.
+        warm = [obs(4)] if mode == "exp" else []
+        first = [bp.submit(s.slot, dec(s, o)).result(30)[0] for s in sess[:2] for o in warm]
+        with bp._compute:  # hold the worker so that both requests queue and run as one batch
+            futs = [bp.submit(sess[0].slot, dec(sess[0], good)), bp.submit(sess[1].slot, dec(sess[1], bad))]
+        ok = futs[0].result(30)[0]
+        with pytest.raises(ProtocolError) as e:
+            futs[1].result(30)
+        assert e.value.code == "non_finite_output" and np.isfinite(first).all() and np.isfinite(ok).all()
+        after = bp.submit(sess[1].slot, dec(sess[1], good)).result(30)[0]  # the bad slot, as if untouched
+        for o in warm:
+            bp.submit(sess[2].slot, dec(sess[2], o)).result(30)
+        fresh = bp.submit(sess[2].slot, dec(sess[2], good)).result(30)[0]  # a slot that saw only good ones
+        assert np.allclose(after, fresh, atol=1e-6) and np.allclose(ok, fresh, atol=1e-6)
+    finally:
+        bp.shutdown()

@@ -33,6 +33,10 @@ from baku.policy import ObservationError, Policy
 from baku.serve.protocol import ProtocolError
 
 
+class _RetryAlone(Exception):
+    """A batch whose failing row cannot be told apart: its requests are run one by one."""
+
+
 class BatchedPolicy:
     """policy: a Policy used only by this object (its model may be shared). max_batch: requests per forward."""
 
@@ -181,7 +185,11 @@ class BatchedPolicy:
             if chunks is not None:
                 ok &= np.isfinite(chunks).all(axis=(1, 2))
             elif chunk is not None and not np.isfinite(chunk).all():
-                ok[:] = False  # open loop: cannot tell which re-planned row it was; fail the batch's rows
+                if len(batch) > 1:  # open loop: which re-planned row was it? Undo all, retry them one by one
+                    for s, snap in zip(slots, snaps):
+                        self._restore(int(s), snap)
+                    raise _RetryAlone
+                ok[:] = False
             for j in np.flatnonzero(~ok):
                 self._restore(int(slots[j]), snaps[j])
         out: list = []
