@@ -52,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--workers", type=int, default=1, help="collection/evaluation worker processes")
+    ap.add_argument("--success", choices=["any", "last"], default="any",
+                    help="success rule; 'last' runs every episode to its horizon and reports both rules")
     ap.add_argument("--work", default="benchmarks/.work/metaworld", help="datasets and runs")
     ap.add_argument("--out", default="benchmarks/results")
     ap.add_argument("overrides", nargs="*", help="extra training overrides (section.key=value)")
@@ -89,12 +91,16 @@ def main(argv: list[str] | None = None) -> int:
         train(cfg, resume=str(run_dir) if done else None)
     t_train = time.perf_counter() - t0
     policy = Policy.from_checkpoint(run_dir)
-    res = evaluate_policy(policy, EvalConfig(episodes=a.episodes, workers=a.workers, videos=0))
+    res = evaluate_policy(policy, EvalConfig(episodes=a.episodes, workers=a.workers, videos=0, success=a.success))
     out = {**header, "tasks": list(res["tasks"]), "demos_per_task": a.demos, "observation": obs, "steps": steps,
            "batch_size": a.batch_size, "collect_s": t_collect, "train_s": t_train, "eval_s": res["timing"]["wall_s"],
            "expert_success": {t: s["success_rate"] for t, s in col["expert"].items()},
            "results": {t: {k: r[k] for k in ("successes", "episodes", "rate", "ci95")} for t, r in res["tasks"].items()},
-           "mean": res["mean"], "eval_timing": res["timing"], "paper_mean": 0.79,
+           "mean": res["mean"], "success_rule": a.success,
+           "by_rule": {k: {"rate": r["rate"], "ci95": r["ci95"]} for k, r in res["by_rule"].items()},
+           "results_by_rule": {t: {k: r["successes"] for k, r in res["tasks"][t]["by_rule"].items()}
+                               for t in res["tasks"]},
+           "eval_timing": res["timing"], "paper_mean": 0.79,
            # own threads: the trainer's compute threads, or the evaluation workers, whichever is more
            "load": quiet_label(before, load_info(),
                                own_threads=max(cfg.train.threads or os.cpu_count() or 1, a.workers))}
