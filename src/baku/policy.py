@@ -93,6 +93,20 @@ class Policy:
         for i in np.atleast_1d(env_ids):
             self._hist[int(i)].clear()
 
+    def env_state(self, env: int) -> tuple:
+        """A copy of one env's episode state (ensembling buffer, open-loop chunk, history), for
+        ``restore_env_state``: a caller that rejects a step's result (the server, on a non-finite
+        action) puts the env back as if the step had not happened."""
+        e, x = self._ens, self._exec
+        return (e.buf[env].copy(), e.slot_step[env].copy(), e.valid[env].copy(), e.t[env].copy(),
+                x.buf[env].copy(), x.pos[env].copy(), list(self._hist[env]))
+
+    def restore_env_state(self, env: int, state: tuple) -> None:
+        e, x = self._ens, self._exec
+        e.buf[env], e.slot_step[env], e.valid[env], e.t[env], x.buf[env], x.pos[env], hist = state
+        self._hist[env].clear()
+        self._hist[env].extend(hist)
+
     # --- inference ----------------------------------------------------------------------------
     def embed_instructions(self, texts: list[str]) -> np.ndarray:
         missing = [t for t in dict.fromkeys(texts) if t not in self._emb]

@@ -133,20 +133,6 @@ class BatchedPolicy:
             return np.stack([self._batch_emb[t] for t in texts])
         return self._policy_embed(texts)
 
-    # --- per-slot state, so that a request whose result is not finite leaves no trace -----------
-    def _snapshot(self, slot: int) -> tuple:
-        p = self.policy
-        e, x = p._ens, p._exec
-        return (e.buf[slot].copy(), e.slot_step[slot].copy(), e.valid[slot].copy(), e.t[slot].copy(),
-                x.buf[slot].copy(), x.pos[slot].copy(), list(p._hist[slot]))
-
-    def _restore(self, slot: int, snap: tuple) -> None:
-        p = self.policy
-        e, x = p._ens, p._exec
-        e.buf[slot], e.slot_step[slot], e.valid[slot], e.t[slot], x.buf[slot], x.pos[slot], hist = snap
-        p._hist[slot].clear()
-        p._hist[slot].extend(hist)
-
     def _act(self, batch) -> list:
         """Run one batch; per request (action float32[A], chunk float32[q, A] | None) or the exception."""
         obs = [b[1] for b in batch]
@@ -164,14 +150,14 @@ class BatchedPolicy:
         dev = str(self.policy.device).split(":")[0]
         ctx = torch.autocast(dev, dtype=torch.bfloat16) if self.precision == "bf16" else contextlib.nullcontext()
         with self._compute, ctx:
-            snaps = [self._snapshot(int(s)) for s in slots]
+            snaps = [self.policy.env_state(int(s)) for s in slots]
             self._batch_emb = {o["instruction"].strip(): o["_embedding"] for o in obs
                                if "_embedding" in o and isinstance(o.get("instruction"), str)}
             try:
                 actions = np.asarray(self.policy.act(stacked, env_ids=slots), np.float32)
             except Exception as e:  # whatever failed, the slots are as before (the rows are retried alone)
                 for s, snap in zip(slots, snaps):
-                    self._restore(int(s), snap)
+                    self.policy.restore_env_state(int(s), snap)
                 if isinstance(e, ObservationError):
                     raise ProtocolError("bad_observation", str(e)) from None
                 raise
@@ -187,11 +173,11 @@ class BatchedPolicy:
             elif chunk is not None and not np.isfinite(chunk).all():
                 if len(batch) > 1:  # open loop: which re-planned row was it? Undo all, retry them one by one
                     for s, snap in zip(slots, snaps):
-                        self._restore(int(s), snap)
+                        self.policy.restore_env_state(int(s), snap)
                     raise _RetryAlone
                 ok[:] = False
             for j in np.flatnonzero(~ok):
-                self._restore(int(slots[j]), snaps[j])
+                self.policy.restore_env_state(int(slots[j]), snaps[j])
         out: list = []
         for j in range(len(batch)):
             if ok[j]:
