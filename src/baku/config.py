@@ -186,6 +186,16 @@ class TrainConfig:
     """Wrap the model in torch.compile (60-100 s to compile on CPU)."""
     seed: int = 0
     """Seed for weights, dropout and the batch sequence."""
+    init_from: str = ""
+    """Pre-train -> fine-tune: start from this checkpoint's weights (a run folder, checkpoint folder or
+    model.safetensors). Tensors whose name and shape match load; the action head is re-initialized when
+    the action dimension, chunk or head type differ; statistics and instruction embeddings come from this
+    run's data; the optimizer starts fresh; --resume continues from the run's own weights. The run
+    records what loaded (``baku.train.init_from``, docs/training.md)."""
+    init_strict: bool = True
+    """With train.init_from: a checkpoint of another architecture (trunk width/layers/heads, encoder or
+    token options, observation type) is an error naming the key; false loads only the tensors whose
+    name and shape match and re-initializes the rest."""
     device: str = "auto"
     """'auto' (cuda if present), 'cpu', 'cuda'."""
     threads: int = 0
@@ -378,6 +388,8 @@ def validate(cfg: Config) -> None:
         (cfg.train.batch_size >= 1, "train.batch_size must be >= 1"),
         (cfg.train.lr > 0, "train.lr must be > 0"),
         (0 <= cfg.train.ema < 1, "train.ema must be in [0, 1)"),
+        (cfg.train.init_strict or bool(cfg.train.init_from.strip()),
+         "train.init_strict=false has no effect without train.init_from=CHECKPOINT"),
         (cfg.model.hidden_dim % max(cfg.model.n_head, 1) == 0, "model.hidden_dim must be divisible by model.n_head"),
         (cfg.model.n_layer >= 1 and cfg.model.n_head >= 1, "model.n_layer and model.n_head must be >= 1"),
         (0 <= cfg.model.dropout < 1, "model.dropout must be in [0, 1)"),
