@@ -160,6 +160,8 @@ class DatasetWriter:
         for stale in (self.root / "episodes").glob(".tmp-*"):
             shutil.rmtree(stale, ignore_errors=True)  # left by a killed write
         meta_path = self.root / "meta.json"
+        # What rollback() restores: the metadata and episode count before this writer changed them.
+        self._meta_at_open = meta_path.read_text() if meta_path.exists() else None
         if meta_path.exists():
             self.meta = json.loads(meta_path.read_text())
             if meta:
@@ -169,6 +171,7 @@ class DatasetWriter:
         _atomic_write_json(meta_path, self.meta)
         index_path = self.root / "index.json"
         self.index = json.loads(index_path.read_text()) if index_path.exists() else {"episodes": []}
+        self._count_at_open = len(self.index["episodes"])
 
     def __len__(self) -> int:
         return len(self.index["episodes"])
@@ -200,6 +203,25 @@ class DatasetWriter:
         _atomic_write_json(self.root / "index.json", index)
         self.index = index  # only once committed on disk
         return ep_id
+
+    def rollback(self) -> int:
+        """Remove the episodes this writer committed and restore meta.json as it was when opened.
+
+        For an append that failed part-way: the dataset's index then matches its stats.json again
+        (``close`` never ran, so the statistics are still those of the old episodes). The index is
+        uncommitted first; an episode folder left by a killed rollback is overwritten by the next ``add``.
+        Returns the number of episodes removed.
+        """
+        added = self.index["episodes"][self._count_at_open:]
+        index = {**self.index, "episodes": self.index["episodes"][: self._count_at_open]}
+        _atomic_write_json(self.root / "index.json", index)
+        self.index = index
+        for e in added:
+            shutil.rmtree(self.root / "episodes" / f"{e['id']:06d}", ignore_errors=True)
+        if self._meta_at_open is not None:
+            self.meta = json.loads(self._meta_at_open)
+            _atomic_write_json(self.root / "meta.json", self.meta)
+        return len(added)
 
     def close(self) -> Path:
         """Compute statistics, then make the dataset visible at its final path."""
