@@ -66,10 +66,11 @@ def test_libero_file_values_orientation_proprio(tmp_path):
     for i, name in enumerate(["demo_0", "demo_1"]):
         ep, t = s.episode(i), truth[name]
         assert ep.meta == {"source_file": LIBERO_NAME, "source_demo": name}
-        np.testing.assert_allclose(ep.actions, t["actions"], rtol=1e-6)
-        np.testing.assert_allclose(ep.proprio, t["proprio"], rtol=1e-6)  # joint_states then gripper_states
-        np.testing.assert_array_equal(ep.images["agentview"], t["agentview"])  # flipped back upright
-        np.testing.assert_array_equal(ep.images["eye_in_hand"], t["eye_in_hand"])
+        # --align shift (LIBERO's default): actions[t] with obs[t-1]; tests/test_import_align.py checks the timing
+        np.testing.assert_allclose(ep.actions, t["actions"][1:], rtol=1e-6)
+        np.testing.assert_allclose(ep.proprio, t["proprio"][:-1], rtol=1e-6)  # joint_states then gripper_states
+        np.testing.assert_array_equal(ep.images["agentview"], t["agentview"][:-1])  # flipped back upright
+        np.testing.assert_array_equal(ep.images["eye_in_hand"], t["eye_in_hand"][:-1])
         assert ep.images["agentview"][:, 0].mean() > ep.images["agentview"][:, -1].mean() + 100  # top is bright
 
 

@@ -108,6 +108,17 @@ def concat_lowdim(parts: list[np.ndarray], T: int, names: list[str], where: str)
     return np.concatenate(cols, axis=1)
 
 
+def existing_info(out: Path) -> dict:
+    """``meta.info`` of the dataset at ``out`` (or of its unfinished ``.partial``); {} when there is none.
+
+    Importers merge into it what they would otherwise replace (``tasks_info`` of earlier runs)."""
+    for root in (out, out.with_name(out.name + ".partial")):
+        meta = root / "meta.json"
+        if meta.exists():
+            return json.loads(meta.read_text()).get("info", {})
+    return {}
+
+
 def check_resume(out: Path, settings: dict) -> None:
     """Refuse to continue a dataset imported with other options (its episodes would not match)."""
     for root in (out, out.with_name(out.name + ".partial")):

@@ -12,6 +12,18 @@ Source layout (one file per task for LIBERO, e.g. ``KITCHEN_SCENE1_put_the_black
         states, rewards, dones
     mask/<filter>             optional lists of demo names (robomimic train/valid splits)
 
+Alignment (``--align``). A policy must see the observation *before* the action it is trained to
+output. LIBERO's scripts/create_dataset.py replays each demo and stores, for step j, the ``obs``
+returned by ``env.step(actions[j])`` (after the action) next to ``states[j]`` (the state before it).
+robomimic's dataset_states_to_obs.py stores ``obs[t]`` rendered from ``states[t]`` (before the
+action). So (docs/data_formats.md quotes both scripts):
+
+* ``shift`` (LIBERO's default): step t of the imported episode is ``actions[t+1]`` with ``obs[t]``
+  (= the observation before ``actions[t+1]``) and ``states[t+1]``; the first step is dropped (T-1 steps).
+* ``rerender``: ``actions[t]`` with the observation re-rendered from ``states[t]`` by the LIBERO
+  simulator (libero_rerender.py): T steps, any image size, a simulator frame per step.
+* ``none`` (robomimic's default): ``actions[t]`` with ``obs[t]`` as stored.
+
 Mapping (``preset`` gives the defaults, every part can be overridden):
 
 * cameras: source image key -> baku camera name. LIBERO: agentview_rgb -> agentview,
@@ -24,30 +36,43 @@ Mapping (``preset`` gives the defaults, every part can be overridden):
   ("vertical"), as BAKU's generate_libero.py does. robomimic files are already upright.
 * instruction: LIBERO's ``problem_info.language_instruction``; else derived from the file
   name (scene prefix dropped, underscores -> spaces); robomimic: ``--instruction`` or the
-  environment name. task name: the file stem less ``_demo``.
+  environment name. task name: the file stem less ``_demo`` (LIBERO's task name; several
+  LIBERO-90 tasks share one instruction, so ``meta.info.tasks_info`` maps each task name to its
+  instruction for the evaluator).
 
-Memory stays bounded by one demo: demos are read and committed one at a time.
+Every demo of every file is checked before anything is written (hdf5_source.plan); a read error
+later (a corrupt chunk) is a DatasetError naming file/demo/key, and an append to an existing
+dataset that fails part-way is rolled back (DatasetWriter.rollback), so the dataset keeps its
+episodes and statistics. Memory stays bounded by one demo: demos are read and committed one at a time.
 """
 
 from __future__ import annotations
 
-import json
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from baku.data.formats.common import (FLIPS, ResumeIndex, camera_name, check_resume, concat_lowdim, orient, progress,
-                                      resize, unknown_key)
+from baku.data.formats.common import (FLIPS, ResumeIndex, check_resume, concat_lowdim, existing_info, orient,
+                                      progress, resize)
+from baku.data.formats.hdf5_source import (RENDERED, FilePlan, instruction_from_filename, open_file, plan,  # noqa: F401
+                                           read)
 from baku.data.store import DatasetError, DatasetWriter, Episode
+
+ALIGNS = ("shift", "rerender", "none")
+ALIGN_NOTES = {
+    "shift": "actions[t] paired with obs[t-1] (LIBERO stores obs after the action); first step dropped",
+    "rerender": "actions[t] paired with the observation re-rendered from states[t] by the LIBERO simulator",
+    "none": "actions[t] paired with obs[t] as stored (robomimic stores obs before the action)",
+}
 
 PRESETS: dict[str, dict[str, Any]] = {
     "libero": {
         "cameras": {"agentview_rgb": "agentview", "eye_in_hand_rgb": "eye_in_hand"},
         "proprio": ["joint_states", "gripper_states"],
         "flip": "vertical",
+        "align": "shift",
         "fps": 20,  # LIBERO's control frequency
         "action_meaning": ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"],
     },
@@ -55,6 +80,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "cameras": None,  # every *_image key
         "proprio": ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"],
         "flip": "none",
+        "align": "none",
         "fps": 20,
         "action_meaning": [],
     },
@@ -71,6 +97,7 @@ class Hdf5Options:
     state: list[str] = field(default_factory=list)  # obs keys (or "states") concatenated into state
     flip: str | None = None
     image_size: int | None = None  # square resize target (None = keep the source size)
+    align: str | None = None  # shift | rerender | none (None = the preset's)
     instruction: str | None = None  # one instruction for every file (overrides the file's own)
     instruction_from: str = "auto"  # auto | problem_info | filename
     filter_key: str | None = None  # only demos listed in mask/<filter_key>
@@ -81,201 +108,68 @@ class Hdf5Options:
         if self.preset not in PRESETS:
             raise DatasetError(f"unknown preset {self.preset!r}; choose one of {', '.join(PRESETS)}")
         p = PRESETS[self.preset]
-        flip = self.flip or p["flip"]
+        align = self.align or p["align"]
+        if align not in ALIGNS:
+            raise DatasetError(f"unknown alignment {align!r}; choose one of {', '.join(ALIGNS)}")
+        if align == "rerender" and self.preset != "libero":
+            raise DatasetError("--align rerender needs the LIBERO simulator: only for 'baku import libero'")
+        # Re-rendered frames come from the suite the right way up: no flip applies.
+        flip = "none" if align == "rerender" else (self.flip or p["flip"])
         if flip not in FLIPS:
             raise DatasetError(f"unknown flip {flip!r}; choose one of {', '.join(FLIPS)}")
         if self.instruction_from not in ("auto", "problem_info", "filename"):
             raise DatasetError(f"unknown instruction source {self.instruction_from!r} (auto, problem_info, filename)")
-        return Hdf5Options(**{**self.__dict__, "flip": flip,
+        return Hdf5Options(**{**self.__dict__, "flip": flip, "align": align,
                               "cameras": self.cameras if self.cameras is not None else p["cameras"],
                               "proprio": self.proprio if self.proprio is not None else list(p["proprio"])})
 
 
-def _h5py():
-    try:
-        import h5py
-    except ImportError:
-        raise DatasetError("reading HDF5 files needs h5py: pip install 'baku[libero]'") from None
-    return h5py
+def read_demo(f, name: str, p: FilePlan, opts: Hdf5Options, renderer=None) -> Episode:
+    """One demo as an Episode: images uint8[T', S, S, 3] per camera, proprio/state float32[T', D].
 
-
-def find_files(src: str | Path) -> list[tuple[Path, str]]:
-    """The ``.hdf5``/``.h5`` files of ``src`` (a file or a folder, searched recursively), with their names
-    relative to ``src`` (the resume key)."""
-    src = Path(src)
-    if not src.exists():
-        raise DatasetError(f"{src}: no such file or folder")
-    if src.is_file():
-        return [(src, src.name)]
-    files = sorted(p for p in src.rglob("*") if p.suffix in (".hdf5", ".h5") and p.is_file())
-    if not files:
-        raise DatasetError(f"{src}: no .hdf5 files in this folder")
-    return [(p, p.relative_to(src).as_posix()) for p in files]
-
-
-def open_file(path: Path):
-    h5py = _h5py()
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise DatasetError(f"{path}: not a readable HDF5 file ({e})") from None
-    if "data" not in f or not isinstance(f["data"], h5py.Group):
-        keys = sorted(f.keys())
-        f.close()
-        raise DatasetError(f"{path}: no 'data' group (top-level keys: {keys}); expected the robomimic/LIBERO layout")
-    return f
-
-
-def _attr_json(group, name: str) -> dict:
-    raw = group.attrs.get(name)
-    if raw is None:
-        return {}
-    try:
-        out = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
-    except (ValueError, UnicodeDecodeError):
-        return {}
-    return out if isinstance(out, dict) else {}
-
-
-def demo_names(f, filter_key: str | None, where: str) -> list[str]:
-    """Demo group names in numeric order (demo_2 before demo_10), optionally those of mask/<filter_key>."""
-    names = [k for k in f["data"].keys() if k.startswith("demo")]
-    if filter_key:
-        if "mask" not in f or filter_key not in f["mask"]:
-            have = sorted(f["mask"].keys()) if "mask" in f else []
-            raise DatasetError(f"{where}: no filter key {filter_key!r} under mask/ (have: {have or 'none'})")
-        wanted = {n.decode() if isinstance(n, bytes) else str(n) for n in f["mask"][filter_key][()]}
-        names = [n for n in names if n in wanted]
-    num = lambda n: int(m.group()) if (m := re.search(r"\d+", n)) else -1  # noqa: E731
-    return sorted(names, key=lambda n: (num(n), n))
-
-
-def task_name(path: Path) -> str:
-    stem = path.stem
-    return stem[: -len("_demo")] if stem.endswith("_demo") else stem
-
-
-def instruction_from_filename(path: Path) -> str:
-    """``KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5`` -> ``put the black bowl on the plate``."""
-    words = task_name(path).split("_")
-    while len(words) > 1 and words[0] and words[0] == words[0].upper() and any(c.isalpha() for c in words[0]):
-        words = words[1:]  # drop the scene prefix (upper-case words like KITCHEN, SCENE1)
-    return " ".join(w for w in words if w).strip()
-
-
-def instruction_for(f, path: Path, opts: Hdf5Options) -> str:
-    if opts.instruction:
-        return opts.instruction
-    data = f["data"]
-    info = _attr_json(data, "problem_info")
-    lang = info.get("language_instruction") or data.attrs.get("language_instruction")
-    if isinstance(lang, bytes):
-        lang = lang.decode()
-    if isinstance(lang, (list, tuple)):
-        lang = " ".join(map(str, lang))
-    if opts.instruction_from in ("auto", "problem_info") and lang and str(lang).strip():
-        return str(lang).strip()
-    if opts.instruction_from == "problem_info":
-        raise DatasetError(f"{path}: data attrs have no problem_info.language_instruction; "
-                           "use --instruction-from filename or --instruction TEXT")
-    if opts.preset == "robomimic" and opts.instruction_from == "auto":
-        env = _attr_json(data, "env_args").get("env_name")
-        if env:  # "PickPlaceCan" -> "pick place can"
-            return " ".join(re.findall(r"[A-Z][a-z0-9]*|[a-z0-9]+", str(env))).lower()
-    text = instruction_from_filename(path)
-    if not text:
-        raise DatasetError(f"{path}: cannot derive an instruction from the file name; pass --instruction TEXT")
-    return text
-
-
-def _obs_keys(demo) -> tuple[list[str], list[str]]:
-    """(image keys, low-dim keys) of a demo's obs group."""
-    images, lowdim = [], []
-    for k, d in demo["obs"].items():
-        if d.ndim == 4 and d.shape[-1] == 3 and d.dtype == np.uint8:
-            images.append(k)
-        elif d.ndim in (1, 2) and (np.issubdtype(d.dtype, np.number) or d.dtype == bool):
-            lowdim.append(k)
-    return sorted(images), sorted(lowdim)
-
-
-def check_keys(f, demo_name: str, opts: Hdf5Options, where: str) -> dict[str, str]:
-    """Validate the options against one demo; returns the camera mapping to use."""
-    demo = f["data"][demo_name]
-    if "actions" not in demo:
-        raise DatasetError(f"{where}/{demo_name}: key 'actions' is missing (keys: {sorted(demo.keys())})")
-    if "obs" not in demo:
-        raise DatasetError(f"{where}/{demo_name}: group 'obs' is missing (keys: {sorted(demo.keys())})")
-    images, lowdim = _obs_keys(demo)
-    cameras = opts.cameras if opts.cameras is not None else {k: camera_name(k) for k in images if
-                                                             k.endswith("_image") or k.endswith("_rgb")}
-    for k in cameras:
-        if k not in images:
-            raise unknown_key("image key", k, images, f"{where}/{demo_name}", "--cameras")
-    if len(set(cameras.values())) != len(cameras):
-        raise DatasetError(f"{where}: two image keys map to the same camera name: {cameras}")
-    for flag, keys in (("--proprio", opts.proprio or []), ("--state", opts.state)):
-        for k in keys:
-            if k == "states" and flag == "--state" and "states" in demo:
-                continue
-            if k not in lowdim:
-                raise unknown_key("low-dim key", k, lowdim, f"{where}/{demo_name}", flag)
-    return cameras
-
-
-def read_demo(f, name: str, cameras: dict[str, str], opts: Hdf5Options, instruction: str, task: str,
-              source: str) -> Episode:
-    """One demo as an Episode: images uint8[T, S, S, 3] per camera, proprio/state float32[T, D]."""
+    T' = T - 1 under ``align="shift"`` (see the module docstring), else T.
+    """
     demo = f["data"][name]
-    where = f"{source}/{name}"
-    actions = np.asarray(demo["actions"][()], dtype=np.float32)
+    where = f"{p.source}/{name}"
+    T = p.steps[name]
+    shift = opts.align == "shift"
+    before = slice(1, T) if shift else slice(0, T)  # actions and states: already "before action t"
+    obs_rows = slice(0, T - 1) if shift else slice(0, T)  # obs[t-1]: the observation before actions[t]
+    actions = np.asarray(read(demo, "actions", where, before), dtype=np.float32)
     if actions.ndim == 1:
         actions = actions[:, None]
-    T = len(actions)
-    images = {}
-    for key, cam in cameras.items():
-        frames = demo["obs"][key][()]
-        if len(frames) != T:
-            raise DatasetError(f"{where}: obs/{key} has {len(frames)} frames, actions have {T}")
-        images[cam] = resize(orient(frames, opts.flip), opts.image_size)
-    proprio = concat_lowdim([demo["obs"][k][()] for k in opts.proprio or []], T, opts.proprio or [], where)
-    state = concat_lowdim([demo[k][()] if k == "states" else demo["obs"][k][()] for k in opts.state], T,
-                          opts.state, where)
-    return Episode(actions=actions, instruction=instruction, images=images, proprio=proprio, state=state,
-                   task=task, meta={"source_file": source, "source_demo": name})
+    n = len(actions)
+    if renderer is not None:
+        r = renderer.render(p.task, read(demo, "states", where), where, [RENDERED[k] for k in p.cameras])
+        images = {cam: resize(r["images"][RENDERED[k]], opts.image_size) for k, cam in p.cameras.items()}
+        proprio = r["proprio"] if opts.proprio else None
+    else:
+        images = {cam: resize(orient(read(demo, f"obs/{k}", where, obs_rows), opts.flip), opts.image_size)
+                  for k, cam in p.cameras.items()}
+        proprio = concat_lowdim([read(demo, f"obs/{k}", where, obs_rows) for k in opts.proprio], n,
+                                opts.proprio, where)
+    state = concat_lowdim([read(demo, "states", where, before) if k == "states" else
+                           read(demo, f"obs/{k}", where, obs_rows) for k in opts.state], n, opts.state, where)
+    return Episode(actions=actions, instruction=p.instruction, images=images, proprio=proprio, state=state,
+                   task=p.task, meta={"source_file": p.source, "source_demo": name})
 
 
-@dataclass
-class _Plan:
-    path: Path
-    source: str
-    demos: list[str]
-    instruction: str
-    task: str
-    cameras: dict[str, str]
-
-
-def plan(src: str | Path, opts: Hdf5Options) -> list[_Plan]:
-    """Open every file once (metadata only) and check it before anything is written."""
-    out = []
-    for path, source in find_files(src):
-        with open_file(path) as f:
-            demos = demo_names(f, opts.filter_key, str(path))
-            if not demos:
-                raise DatasetError(f"{path}: no demo_* groups under data/")
-            if opts.max_demos:
-                demos = demos[: opts.max_demos]
-            cameras = check_keys(f, demos[0], opts, str(path))
-            out.append(_Plan(path, source, demos, instruction_for(f, path, opts), task_name(path), cameras))
-    cams = {tuple(sorted(p.cameras.items())) for p in out}
-    if len(cams) > 1:
-        raise DatasetError(f"the files have different image keys ({sorted(cams)}); choose them with --cameras")
-    return out
-
-
-def _settings(opts: Hdf5Options, cameras: dict[str, str]) -> dict:
+def _settings(opts: Hdf5Options, cameras: dict[str, str], image_size: int | None) -> dict:
     return {"preset": opts.preset, "cameras": cameras, "proprio": opts.proprio, "state": opts.state,
-            "flip": opts.flip, "image_size": opts.image_size, "filter_key": opts.filter_key}
+            "flip": opts.flip, "image_size": image_size, "filter_key": opts.filter_key, "align": opts.align}
+
+
+def _render_size(plans: list[FilePlan], opts: Hdf5Options) -> int:
+    """--align rerender without --image-size renders at the source frames' size (128 if none stored)."""
+    if opts.image_size:
+        return opts.image_size
+    p = plans[0]
+    with open_file(p.path) as f:
+        obs = f["data"][p.demos[0]].get("obs")
+        for k in p.cameras:
+            if obs is not None and k in obs and obs[k].ndim == 4:
+                return int(obs[k].shape[1])
+    return 128
 
 
 def import_hdf5(src: str | Path, out: str | Path, opts: Hdf5Options | None = None) -> dict:
@@ -283,36 +177,54 @@ def import_hdf5(src: str | Path, out: str | Path, opts: Hdf5Options | None = Non
     opts = (opts or Hdf5Options()).resolved()
     plans = plan(src, opts)
     out = Path(out)
-    settings = _settings(opts, plans[0].cameras)
+    image_size = _render_size(plans, opts) if opts.align == "rerender" else opts.image_size
+    settings = _settings(opts, plans[0].cameras, image_size)
     check_resume(out, settings)
+    renderer = None
+    if opts.align == "rerender":
+        from baku.data.formats.libero_rerender import Rerenderer
+
+        renderer = Rerenderer(image_size)  # fails here, before writing, when the simulator is missing
+        opts = Hdf5Options(**{**opts.__dict__, "image_size": image_size})
     preset = PRESETS[opts.preset]
-    meta = {"source": opts.preset, "fps": preset["fps"], "import": settings,
-            "image_size": opts.image_size or 0, "action_meaning": preset["action_meaning"]}
+    tasks = {p.task: {"name": p.task, "instruction": p.instruction} for p in plans}
+    meta = {"source": opts.preset, "fps": preset["fps"], "import": settings, "image_size": image_size or 0,
+            "action_meaning": preset["action_meaning"], "alignment": ALIGN_NOTES[opts.align],
+            "tasks_info": {**existing_info(out).get("tasks_info", {}), **tasks}}
     if opts.preset == "libero":
         meta["suite"] = "libero"
     written = skipped = 0
-    with DatasetWriter(out, meta=meta) as w:
-        done = ResumeIndex(w)
-        bar = progress(sum(len(p.demos) for p in plans), f"import {opts.preset}", opts.progress)
-        try:
-            for p in plans:
-                todo = [d for d in p.demos if (p.source, d) not in done]
-                skipped += len(p.demos) - len(todo)
-                bar.update(len(p.demos) - len(todo))
-                if not todo:
-                    continue
-                bar.set_postfix_str(p.task[:40])
-                with open_file(p.path) as f:
-                    for name in todo:
-                        ep = read_demo(f, name, p.cameras, opts, p.instruction, p.task, p.source)
-                        try:
-                            w.add(ep)
-                        except DatasetError as e:
-                            hint = " (different image sizes: pass --image-size)" if "images." in str(e) else ""
-                            raise DatasetError(f"{p.source}/{name}: {e}{hint}") from None
-                        written += 1
-                        bar.update(1)
-        finally:
-            bar.close()
+    try:
+        with DatasetWriter(out, meta=meta) as w:
+            done = ResumeIndex(w)
+            bar = progress(sum(len(p.demos) for p in plans), f"import {opts.preset}", opts.progress)
+            try:
+                for p in plans:
+                    todo = [d for d in p.demos if (p.source, d) not in done]
+                    skipped += len(p.demos) - len(todo)
+                    bar.update(len(p.demos) - len(todo))
+                    if not todo:
+                        continue
+                    bar.set_postfix_str(p.task[:40])
+                    with open_file(p.path) as f:
+                        for name in todo:
+                            ep = read_demo(f, name, p, opts, renderer)
+                            try:
+                                w.add(ep)
+                            except DatasetError as e:
+                                hint = " (different image sizes: pass --image-size)" if "images." in str(e) else ""
+                                raise DatasetError(f"{p.source}/{name}: {e}{hint}") from None
+                            written += 1
+                            bar.update(1)
+            except BaseException:
+                if w.appending:  # the dataset existed: back to its episodes and statistics
+                    w.rollback()
+                    written = 0
+                raise
+            finally:
+                bar.close()
+    finally:
+        if renderer is not None:
+            renderer.close()
     return {"out": str(out), "files": len(plans), "written": written, "skipped": skipped,
-            "episodes": written + skipped}
+            "episodes": written + skipped, "align": opts.align}
