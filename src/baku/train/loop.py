@@ -24,7 +24,7 @@ import torch.distributed as dist
 from baku import kernels
 from baku.config import Config, ConfigError, dumps, from_dict  # noqa: F401
 from baku.train import checkpoint as ckpt
-from baku.train import rng
+from baku.train import init_from, rng
 from baku.train.build import build, fingerprint
 from baku.train.loader import BatchStream
 from baku.train.logger import RunLogger
@@ -140,6 +140,9 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     if rank == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(dumps(cfg))
+    # Pre-train -> fine-tune: after the model and the new data's statistics, before pre-fit and optimizer.
+    resuming = resume is not None and (run_dir / "checkpoints" / "latest").exists()
+    init_from.apply(model, cfg, built.meta, run_dir, resuming, rank)
     head = model.head
     if head.needs_fit():
         from baku.train.prefit import prefit_head
