@@ -28,7 +28,6 @@ source again; its checkpoints carry the original run's record forward.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ import torch
 from safetensors.torch import load_file
 
 from baku.config import Config, ConfigError
+from baku.kernels.cache import sha256 as file_sha256  # streamed, 1 MiB blocks
 from baku.train import checkpoint as ckpt
 
 # Config keys whose difference makes the source's weights meaningless for this model.
@@ -89,14 +89,6 @@ def _get(d: dict, dotted: str):
     for part in dotted.split("."):
         d = d.get(part, {}) if isinstance(d, dict) else {}
     return d if d != {} else None
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _head_reason(src_cfg: dict, src_spec: dict, cfg: Config, model, src: dict, own: dict) -> str | None:
