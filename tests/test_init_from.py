@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from baku.cli import main as cli
 from baku.config import ConfigError, apply_overrides, preset
 from baku.data.store import DatasetWriter, Episode
 from baku.data.synthetic import make_toy_dataset, render_block
@@ -157,6 +158,7 @@ def test_the_run_records_its_source_and_resume_does_not_reload(source, new_data,
     shutil.rmtree(src_copy)  # a resume that tried to load init_from again would fail here
     resumed = train(_cfg(new_data, *over, "train.run_name=paused"), resume=paused)
     assert read_meta(resumed)["step"] == 4 and read_meta(resumed)["init_from"] == rec
+    assert cli(["train", "--resume", str(paused), f"train.init_from={straight}"]) == 2  # refused, names the key
     a, b = load_weights(straight), load_weights(resumed)
     for k in a:  # exact resume: the fine-tune continued from its own step-2 weights, not the source's
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)

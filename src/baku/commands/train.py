@@ -22,7 +22,8 @@ def add_parser(sub) -> None:
 
 # On --resume, keys that decide the model's shape or the training data cannot change: the checkpoint's
 # weights and the batch stream belong to the saved values. Where the data lives and how it is loaded can.
-_RESUME_FIXED = ("model.", "data.", "train.seed", "train.batch_size")
+# train.init_from is read only when a run starts: a resumed run continues from its own weights.
+_RESUME_FIXED = ("model.", "data.", "train.seed", "train.batch_size", "train.init_from", "train.init_strict")
 _RESUME_FREE = ("data.path", "data.num_workers", "data.prefetch")
 
 
