@@ -66,7 +66,9 @@ class DataConfig:
 @dataclass
 class ModelConfig:
     image_size: int = 84
-    """Expected square image size (paper: 84 Meta-World, 128 LIBERO/xArm)."""
+    """Expected square image size (paper: 84 Meta-World, 128 LIBERO/xArm); 0 = the dataset's, whatever it is
+    (>= 16; the encoder ends in a spatial softmax, so one set of weights takes any size), resolved when
+    training starts and recorded in config.json. The tiny preset uses 0."""
     repr_dim: int = 512
     """Width of every sensory token before the trunk."""
     hidden_dim: int = 256
@@ -276,7 +278,7 @@ PRESETS: dict[str, typing.Callable[[], Config]] = {
     "xarm": lambda: _preset(preset="xarm", suite="xarm", demos_per_task=15, model__image_size=128, data__chunk=20,
                             data__goal_jitter=9, train__steps=200_000, train__batch_size=64),
     # Small and fast: the synthetic toy task used by tests and the offline demo.
-    "tiny": lambda: _preset(preset="tiny", suite="synthetic", model__image_size=32, model__n_layer=2,
+    "tiny": lambda: _preset(preset="tiny", suite="synthetic", model__image_size=0, model__n_layer=2,
                             model__hidden_dim=64, model__repr_dim=64, model__head_hidden=64, model__dropout=0.0,
                             data__chunk=4, train__steps=300, train__batch_size=32, train__log_every=25,
                             train__save_every=100, data__val_fraction=0.1),
@@ -390,6 +392,9 @@ def validate(cfg: Config) -> None:
         (0 <= cfg.train.ema < 1, "train.ema must be in [0, 1)"),
         (cfg.train.init_strict or bool(cfg.train.init_from.strip()),
          "train.init_strict=false has no effect without train.init_from=CHECKPOINT"),
+        (cfg.model.image_size == 0 or cfg.model.image_size >= 16,
+         f"model.image_size={cfg.model.image_size}: use 0 (the dataset's size) or >= 16 (the encoder downsamples by 8 "
+         f"before its spatial softmax)"),
         (cfg.model.hidden_dim % max(cfg.model.n_head, 1) == 0, "model.hidden_dim must be divisible by model.n_head"),
         (cfg.model.n_layer >= 1 and cfg.model.n_head >= 1, "model.n_layer and model.n_head must be >= 1"),
         (0 <= cfg.model.dropout < 1, "model.dropout must be in [0, 1)"),

@@ -58,6 +58,28 @@ def split_train_val(store: EpisodeStore, cfg: Config) -> tuple[list[int], list[i
     return train, val
 
 
+def _image_size(store: EpisodeStore, cams: list[str], cfg: Config) -> None:
+    """Check the cameras' image size against model.image_size; 0 takes the dataset's (written into ``cfg``,
+    so config.json and every checkpoint record the size the model was trained on)."""
+    sizes = {c: store.keys[f"images.{c}"]["shape"][:2] for c in cams}
+    (h, w), want = sizes[cams[0]], cfg.model.image_size
+    for c, s in sizes.items():
+        if s != [h, w]:
+            raise DatasetError(f"{store.root}: camera {c!r} has {s[0]}x{s[1]} images, {cams[0]!r} {h}x{w}; the cameras "
+                               f"share one image size: re-import with --image-size N (or pick data.cameras)")
+    if h != w:
+        raise DatasetError(f"{store.root}: images are {h}x{w}; the model takes square images: re-import with "
+                           f"--image-size N to resize them")
+    if want == 0:
+        if h < 16:
+            raise DatasetError(f"{store.root}: images are {h}x{w}; model.image_size=0 takes the dataset's size, which "
+                               f"must be >= 16 (the encoder downsamples by 8): re-import with --image-size 16 or more")
+        cfg.model.image_size = h
+    elif h != want:
+        raise DatasetError(f"{store.root}: images are {h}x{w} but model.image_size={want}; set model.image_size={h} "
+                           f"(or 0: the dataset's size), or re-import with --image-size {want}")
+
+
 def build(cfg: Config, embed_text: bool = True) -> Built:
     d = cfg.data
     if not d.path:
@@ -72,10 +94,7 @@ def build(cfg: Config, embed_text: bool = True) -> Built:
     if store.stats is None:
         raise DatasetError(f"{store.root}: stats.json is missing (the dataset was not closed by DatasetWriter)")
     if d.obs == "pixels":
-        size = store.keys[f"images.{cams[0]}"]["shape"][:2]
-        if size != [cfg.model.image_size] * 2:
-            raise DatasetError(f"{store.root}: images are {size[0]}x{size[1]} but model.image_size="
-                               f"{cfg.model.image_size}; set model.image_size={size[0]} or re-collect")
+        _image_size(store, cams, cfg)
     train_ids, val_ids = split_train_val(store, cfg)
     info = store.info
     spec = ModelSpec(cameras=cams if d.obs == "pixels" else [], action_dim=store.dim("actions"),
