@@ -91,6 +91,17 @@ class Suite(abc.ABC):
     action_dim: int
     action_meaning: list[str]
     fps: float
+    max_horizon: int = 500
+    """The longest episode an env of this suite may run (``--horizon`` above it is an error)."""
+    default_episodes: int = 10
+    """Evaluation episodes per task when the user gives none (the suite's standard protocol)."""
+    envs_per_process: int | None = None
+    """At most this many live envs in one process (None: no limit). robosuite (LIBERO) keeps one
+    render context per process; a second one in the same process failed on our machines."""
+
+    def cameras_for(self, task: str) -> list[str]:
+        """Camera names an env of ``task`` renders (the image keys of its observations)."""
+        return [self.task(task).camera]
 
     @abc.abstractmethod
     def task_names(self) -> list[str]:

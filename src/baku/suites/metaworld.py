@@ -151,6 +151,10 @@ class MetaWorldSuite(Suite):
         instruction, camera, horizon = TASKS[base]
         return TaskInfo(name=canon, instruction=instruction, camera=camera, horizon=horizon)
 
+    def cameras_for(self, task: str) -> list[str]:
+        self.task(task)  # validates the name
+        return [VIEW]
+
     def make_env(self, task: str, image_size: int = 84, render: str = "fast", camera: str | None = None,
                  images: bool = True) -> MetaWorldEnv:
         return MetaWorldEnv(self.task(task), image_size=image_size, render=render, camera=camera, images=images)
