@@ -238,3 +238,130 @@ def test_cli_export_and_import(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["written"] == 1
     assert main(["import", "lerobot", str(tmp_path / "lr"), "--out", str(tmp_path / "x"), "--cameras", "nope"]) == 2
     assert "valid image features: observation.images.cam" in capsys.readouterr().err
+
+
+# --- damaged inputs: an error naming the file and the episode, never frozen frames -------------------
+
+DATA = ("data", "chunk-000", "file-000.parquet")
+
+
+def test_truncated_parquet_names_file_and_episode(tmp_path):
+    write_lerobot_v3(tmp_path / "lr")
+    path = tmp_path / "lr" / "/".join(DATA)
+    raw = path.read_bytes()
+    path.write_bytes(raw[: len(raw) // 2])  # the footer is gone
+    with pytest.raises(DatasetError, match=r"file-000.parquet: not a readable parquet file, episode 0"):
+        import_lerobot(tmp_path / "lr", tmp_path / "out", LeRobotOptions(progress=False))
+    assert not (tmp_path / "out").exists() and not (tmp_path / "out.partial" / "index.json").exists()
+    meta = tmp_path / "lr" / "meta" / "tasks.parquet"
+    meta.write_bytes(meta.read_bytes()[:20])
+    with pytest.raises(DatasetError, match=r"tasks.parquet: not a readable parquet file"):
+        import_lerobot(tmp_path / "lr", tmp_path / "out")
+
+
+def test_corrupt_parquet_pages_name_file_and_episode(tmp_path):
+    write_lerobot_v3(tmp_path / "lr", lengths=(5, 4, 6))
+    path = tmp_path / "lr" / "/".join(DATA)
+    md = pq.ParquetFile(path).metadata
+    col = [md.row_group(0).column(j) for j in range(md.num_columns)
+           if md.row_group(0).column(j).path_in_schema == "action.list.element"][0]
+    raw = bytearray(path.read_bytes())
+    start = col.data_page_offset
+    raw[start: start + col.total_compressed_size] = b"\xa5" * col.total_compressed_size  # page header and data
+    path.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match=r"file-000.parquet: corrupt parquet data, episode 0: "):
+        import_lerobot(tmp_path / "lr", tmp_path / "out", LeRobotOptions(progress=False))
+
+
+def _rewrite_cell(root, episode: int, frame: int, data: bytes) -> None:
+    path = root / "/".join(DATA)
+    rows = pq.read_table(path).to_pylist()
+    for r in rows:
+        if r["episode_index"] == episode and r["frame_index"] == frame:
+            r["observation.images.top"] = {"bytes": data, "path": None}
+    pq.write_table(pa.Table.from_pylist(rows), path)
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated"])
+def test_bad_png_cell_names_file_episode_and_frame(tmp_path, damage):
+    truth = write_lerobot_v3(tmp_path / "lr")
+    good = png(truth[1]["top"][2])
+    bad = b"\x89PNG not an image at all" if damage == "garbage" else good[: len(good) // 2]
+    _rewrite_cell(tmp_path / "lr", 1, 2, bad)
+    with pytest.raises(DatasetError, match=r"file-000.parquet episode 1: column 'observation.images.top' frame 2: "
+                                           r"not a decodable image"):
+        import_lerobot(tmp_path / "lr", tmp_path / "out", LeRobotOptions(progress=False))
+
+
+def _corrupt_mp4(path, frac: float = 0.5, n: int = 400) -> None:
+    """Overwrite ``n`` bytes in the middle of the mp4's media data (the encoded frames) with 0xFF."""
+    import struct
+
+    raw = bytearray(path.read_bytes())
+    at = raw.find(b"mdat")
+    size = struct.unpack(">I", raw[at - 4: at])[0]
+    mid = at + 4 + int((size - 8) * frac)
+    raw[mid: mid + n] = b"\xff" * n
+    path.write_bytes(bytes(raw))
+
+
+def test_damaged_video_is_an_error_not_frozen_frames(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    write_lerobot_v3(tmp_path / "lr", lengths=(5, 4, 6), video=True)
+    mp4 = tmp_path / "lr" / "videos" / "observation.images.wrist" / "chunk-000" / "file-000.mp4"
+    good = mp4.read_bytes()
+    _corrupt_mp4(mp4, frac=0.5, n=200)  # frames of episode 1 (frames 5-8 of 15)
+    with pytest.raises(DatasetError, match=r"episode \d, feature 'observation.images.wrist': .*file-000.mp4: "
+                                           r"damaged video"):
+        import_lerobot(tmp_path / "lr", tmp_path / "out", LeRobotOptions(progress=False))
+    mp4.write_bytes(good[: int(len(good) * 0.7)])  # truncated: the index (moov, written last) is gone
+    with pytest.raises(DatasetError, match=r"episode 0, feature 'observation.images.wrist': .*file-000.mp4: "):
+        import_lerobot(tmp_path / "lr", tmp_path / "o2", LeRobotOptions(progress=False))
+
+
+def test_video_decode_checks_frame_count_and_stderr(tmp_path):
+    """read_frames directly: a short span, a dropped frame, a clean file."""
+    iio = pytest.importorskip("imageio_ffmpeg")
+    from baku.data.formats.video import read_frames
+
+    rng = np.random.default_rng(0)
+    T, size = 30, 32
+    want = np.clip((np.arange(T) * 8 + 10)[:, None, None, None] + rng.integers(0, 40, (T, size, size, 3)),
+                   0, 255).astype(np.uint8)
+    path = tmp_path / "v.mp4"
+    w = iio.write_frames(str(path), (size, size), fps=FPS, codec="libx264", pix_fmt_out="yuv420p",
+                         output_params=["-g", "2", "-crf", "18"], macro_block_size=1, quality=None,
+                         ffmpeg_log_level="error")
+    w.send(None)
+    for f in want:
+        w.send(np.ascontiguousarray(f))
+    w.close()
+    got = read_frames(path, 1.0, 10, FPS)  # frames 10..19, not one more
+    assert got.shape == (10, size, size, 3)
+    assert np.abs(got.astype(int) - want[10:20].astype(int)).mean() < 10
+    with pytest.raises(DatasetError, match=r"has 10 frames from t=2.000s .* needs 11"):
+        read_frames(path, 2.0, 11, FPS)  # past the end: no frame invented
+    _corrupt_mp4(path, frac=0.5, n=200)
+    with pytest.raises(DatasetError, match="v.mp4: damaged video: ffmpeg reported decode errors"):
+        read_frames(path, 0.0, T, FPS)  # ffmpeg exits 0 here and would repeat the previous frame
+
+
+def test_failed_append_leaves_the_dataset_as_it_was(tmp_path):
+    write_lerobot_v3(tmp_path / "a", lengths=(5, 4))
+    import_lerobot(tmp_path / "a", tmp_path / "out", LeRobotOptions(progress=False))
+    before = {f: (tmp_path / "out" / f).read_text() for f in ("index.json", "meta.json", "stats.json")}
+    write_lerobot_v3(tmp_path / "b", lengths=(5, 4, 6))
+    _rewrite_cell(tmp_path / "b", 2, 0, b"garbage")
+    (tmp_path / "b" / "data" / "chunk-000" / "file-000.parquet").rename(tmp_path / "b" / "data" / "chunk-000" /
+                                                                        "file-001.parquet")
+    info = json.loads((tmp_path / "b" / "meta" / "info.json").read_text())
+    eps = tmp_path / "b" / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    rows = pq.read_table(eps).to_pylist()
+    for r in rows:
+        r["data/file_index"] = 1  # another source file: not already imported from "a"
+    pq.write_table(pa.Table.from_pylist(rows), eps)
+    (tmp_path / "b" / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match="episode 2: column 'observation.images.top' frame 0"):
+        import_lerobot(tmp_path / "b", tmp_path / "out", LeRobotOptions(progress=False))
+    assert {f: (tmp_path / "out" / f).read_text() for f in before} == before
+    assert len(EpisodeStore(tmp_path / "out")) == 2

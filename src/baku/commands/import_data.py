@@ -43,10 +43,10 @@ def _wrap(head: str, text: str) -> str:
 
 def _common(p, src_help: str) -> None:
     p.add_argument("src", help=src_help)
-    p.add_argument("--out", required=True, metavar="DST", help="baku dataset folder to write (re-run the command to resume; "
-                                                "an existing dataset is appended to)")
-    p.add_argument("--image-size", type=int, default=0, metavar="N", help="resize images to N x N (default: 0 = keep the "
-                                                             "source size)")
+    p.add_argument("--out", required=True, metavar="DST",
+                   help="baku dataset folder to write (re-run to resume; an existing dataset is appended to)")
+    p.add_argument("--image-size", type=int, default=0, metavar="N",
+                   help="resize images to N x N (default: 0 = keep the source size)")
     p.add_argument("--instruction", help="use this instruction for every episode (default: the source's)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON (default: one line of text)")
 
@@ -56,7 +56,8 @@ def _hdf5_parser(sub, fmt: str) -> None:
     what = "official LIBERO HDF5 files" if fmt == "libero" else "robomimic HDF5 files"
     p = sub.add_parser(fmt, help=f"import {what}", description=f"Import {what} into a baku dataset.",
                        formatter_class=argparse.RawDescriptionHelpFormatter,
-                       epilog="alignment (--align):\n" + "\n".join(_wrap(f"  {a:9s} ", ALIGN_HELP[a]) for a in d["aligns"]))
+                       epilog="alignment (--align):\n" + "\n".join(_wrap(f"  {a:9s} ", ALIGN_HELP[a])
+                                                                   for a in d["aligns"]))
     _common(p, "an .hdf5 file or a folder of them (searched recursively)")
     p.add_argument("--cameras", help=f"source image keys to keep, as KEY[=NAME],... (default: {d['cameras']})")
     p.add_argument("--proprio", help=f"obs keys concatenated into proprio, comma-separated, 'none' for none "

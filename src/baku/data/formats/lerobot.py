@@ -105,8 +105,7 @@ class LeRobotSource:
             path = self.root / "meta" / "tasks.parquet"
             if not path.exists():
                 raise DatasetError(f"{self.root}: meta/tasks.parquet is missing")
-            _, pq = _pa()
-            t = pq.read_table(path).to_pydict()
+            t = _meta_table(path).to_pydict()
             text_col = next((c for c in ("task", "__index_level_0__") if c in t), None)
             text_col = text_col or next((c for c, v in t.items() if v and isinstance(v[0], str)), None)
             if "task_index" not in t or text_col is None:
@@ -115,11 +114,10 @@ class LeRobotSource:
         path = self.root / "meta" / "tasks.jsonl"
         if not path.exists():
             raise DatasetError(f"{self.root}: meta/tasks.jsonl is missing")
-        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        rows = _jsonl(path)
         return {int(r["task_index"]): str(r["task"]) for r in rows}
 
     def _episodes_v3(self) -> list[EpisodeRef]:
-        _, pq = _pa()
         files = sorted((self.root / "meta" / "episodes").glob("*/*.parquet"))
         if not files:
             raise DatasetError(f"{self.root}: no meta/episodes/chunk-*/file-*.parquet")
@@ -127,8 +125,7 @@ class LeRobotSource:
         video_tpl = self.info.get("video_path") or "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
         out = []
         for f in files:
-            cols = [c for c in pq.read_schema(f).names if not c.startswith("stats/")]
-            for r in pq.read_table(f, columns=cols).to_pylist():
+            for r in _meta_table(f, skip_prefix="stats/").to_pylist():
                 videos = {}
                 for key in self.camera_keys:
                     if self.features[key]["dtype"] == "video":
@@ -149,10 +146,7 @@ class LeRobotSource:
         video_tpl = self.info.get("video_path") or \
             "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
         out = []
-        for line in path.read_text().splitlines():
-            if not line.strip():
-                continue
-            r = json.loads(line)
+        for r in _jsonl(path):
             i = int(r["episode_index"])
             fmt = {"episode_chunk": i // chunk, "episode_index": i}
             videos = {k: (video_tpl.format(video_key=k, **fmt), 0.0) for k in self.camera_keys
@@ -171,13 +165,17 @@ class LeRobotSource:
             path = self.root / rel
             if not path.exists():
                 raise DatasetError(f"{path}: data file is missing (episode {min(eps)})")
-            pf = pq.ParquetFile(path, pre_buffer=False)  # pre-buffering reads far ahead: +100 MB on PNG data
+            try:
+                pf = pq.ParquetFile(path, pre_buffer=False)  # pre-buffering reads far ahead: +100 MB on PNG data
+            except (pa.ArrowException, OSError) as e:
+                raise DatasetError(f"{path}: not a readable parquet file, episode {min(eps)}: "
+                                   f"{_first_line(e)}") from None
             missing = [c for c in columns if c not in pf.schema_arrow.names]
             if missing:
                 raise DatasetError(f"{path}: column {missing[0]!r} is missing (columns: {pf.schema_arrow.names})")
             pending: dict[int, list] = {}
             counts: dict[int, int] = {}
-            for batch in pf.iter_batches(batch_size=256, columns=columns):
+            for batch in _batches(pf, columns, path, eps):
                 ep_col = batch.column(columns.index("episode_index")).to_numpy(zero_copy_only=False)
                 for i in np.unique(ep_col):
                     i = int(i)
@@ -196,6 +194,49 @@ class LeRobotSource:
                 raise DatasetError(f"{path}: episode {e.index} has {got} rows, meta/episodes says {e.length}")
 
 
+def _jsonl(path: Path) -> list[dict]:
+    out = []
+    for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        if line.strip():
+            try:
+                out.append(json.loads(line))
+            except ValueError as e:
+                raise DatasetError(f"{path}: line {n} is not valid JSON ({e})") from None
+    return out
+
+
+def _meta_table(path: Path, skip_prefix: str | None = None):
+    """A metadata parquet file as a table (without columns starting with ``skip_prefix``)."""
+    pa, pq = _pa()
+    try:
+        names = pq.read_schema(path).names
+        cols = None if skip_prefix is None else [c for c in names if not c.startswith(skip_prefix)]
+        return pq.read_table(path, columns=cols)
+    except (pa.ArrowException, OSError) as e:
+        raise DatasetError(f"{path}: not a readable parquet file ({_first_line(e)})") from None
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0][:300] if text else type(e).__name__
+
+
+def _batches(pf, columns: list[str], path: Path, eps: dict[int, EpisodeRef]):
+    """Record batches of one parquet file; a read error (truncated or corrupt file) -> DatasetError naming
+    the file and the first episode of it not yet yielded (the one whose rows were being read)."""
+    import pyarrow as pa
+
+    it = pf.iter_batches(batch_size=256, columns=columns)
+    while True:
+        try:
+            batch = next(it)
+        except StopIteration:
+            return
+        except (pa.ArrowException, OSError) as e:
+            raise DatasetError(f"{path}: corrupt parquet data, episode {min(eps)}: {_first_line(e)}") from None
+        yield batch
+
+
 def vectors(table, key: str) -> np.ndarray:
     """A numeric column (scalars, lists or fixed-size lists) as float32[T, D]."""
     import pyarrow as pa
@@ -210,18 +251,30 @@ def vectors(table, key: str) -> np.ndarray:
     return col.to_numpy(zero_copy_only=False).astype(np.float32).reshape(T, 1)
 
 
-def decode_images(table, key: str, root: Path) -> np.ndarray:
-    """An image column (struct<bytes, path> with PNG/JPEG bytes) as uint8[T, H, W, 3]."""
+def decode_images(table, key: str, root: Path, where: str = "") -> np.ndarray:
+    """An image column (struct<bytes, path> with PNG/JPEG bytes) as uint8[T, H, W, 3].
+
+    A cell that is not a decodable image, or whose size differs from the first frame's, is a
+    DatasetError naming ``where`` (file and episode), the column and the frame."""
     from PIL import Image
 
     frames = []
+    frame_index = table.column("frame_index").to_pylist() if "frame_index" in table.column_names else None
     for i, cell in enumerate(table.column(key).to_pylist()):
+        at = f"{where}: column {key!r} frame {frame_index[i] if frame_index else i}"
         data = cell.get("bytes") if isinstance(cell, dict) else cell
         if data is None and isinstance(cell, dict) and cell.get("path") and (root / cell["path"]).exists():
             data = (root / cell["path"]).read_bytes()
         if data is None:
-            raise DatasetError(f"column {key!r} row {i}: image has neither bytes nor a readable path")
-        frames.append(np.asarray(Image.open(io.BytesIO(data)).convert("RGB")))
+            raise DatasetError(f"{at}: image has neither bytes nor a readable path")
+        try:
+            img = Image.open(io.BytesIO(data))
+            frame = np.asarray(img.convert("RGB"))  # convert() decodes the whole image: errors surface here
+        except Exception as e:  # PIL raises OSError, UnidentifiedImageError, SyntaxError, ValueError, ...
+            raise DatasetError(f"{at}: not a decodable image ({type(e).__name__}: {_first_line(e)})") from None
+        if frames and frame.shape != frames[0].shape:
+            raise DatasetError(f"{at}: image of shape {frame.shape}, the episode's first is {frames[0].shape}")
+        frames.append(frame)
     return np.stack(frames)
 
 
@@ -290,6 +343,11 @@ def import_lerobot(src_path: str | Path, out: str | Path, opts: LeRobotOptions |
                 w.add(_episode(src, ref, table, cams, proprio, state, opts))
                 written += 1
                 bar.update(1)
+        except BaseException:
+            if w.appending:  # the dataset existed: back to its episodes and statistics
+                w.rollback()
+                written = 0
+            raise
         finally:
             bar.close()
     return {"out": str(out), "written": written, "skipped": skipped, "episodes": written + skipped}
@@ -298,20 +356,23 @@ def import_lerobot(src_path: str | Path, out: str | Path, opts: LeRobotOptions |
 def _episode(src: LeRobotSource, ref: EpisodeRef, table, cams: dict[str, str], proprio: list[str],
              state: list[str], opts: LeRobotOptions) -> Episode:
     """One episode's rows -> Episode (images decoded from PNG bytes or from the episode's mp4 span)."""
-    where = f"{src.root.name} episode {ref.index}"
+    where = f"{src.root / ref.data_file} episode {ref.index}"
     T = table.num_rows
     actions = vectors(table, opts.action)
     images = {}
     for key, cam in cams.items():
         if src.features[key]["dtype"] == "image":
-            frames = decode_images(table, key, src.root)
+            frames = decode_images(table, key, src.root, where)
         else:
             from baku.data.formats.video import read_frames
 
             path, start = ref.videos[key]
             if not src.fps:
                 raise DatasetError(f"{src.root}: meta/info.json has no fps (needed to read videos)")
-            frames = read_frames(src.root / path, start, T, src.fps)
+            try:
+                frames = read_frames(src.root / path, start, T, src.fps)
+            except DatasetError as e:  # the message names the mp4; add the episode and the feature
+                raise DatasetError(f"episode {ref.index}, feature {key!r}: {e}") from None
         images[cam] = resize(orient(frames, opts.flip), opts.image_size)
     lowdim = lambda keys: concat_lowdim([vectors(table, k) for k in keys], T, keys, where)  # noqa: E731
     task_ids = table.column("task_index").to_numpy() if "task_index" in table.column_names else []

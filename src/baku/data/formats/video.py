@@ -45,22 +45,47 @@ def read_frames(path: str | Path, start_s: float, count: int, fps: float) -> np.
 
     Seeks half a frame early so a frame whose timestamp rounds to just below ``start_s`` is kept;
     ffmpeg's input seek is frame-accurate when decoding (it decodes from the previous keyframe).
+
+    A damaged file is a DatasetError, never frozen frames: ffmpeg exits 0 on a corrupt packet,
+    prints the decode error and (in its default constant-frame-rate output) repeats the previous
+    frame in place of the lost one. So frames pass through untouched (``-fps_mode passthrough``),
+    decoding stops at the episode's end time (``-t``: a lost frame cannot be made up by the next
+    episode's first frame in a shared file), any decode error on stderr fails, and the frame count
+    must be exactly ``count``.
     """
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: video file is missing")
     size = _video_size(str(path), path.stat().st_mtime_ns)
     seek = max(0.0, float(start_s) - 0.5 / fps)
-    cmd = [ffmpeg_exe(), "-nostdin", "-loglevel", "error", "-ss", f"{seek:.6f}", "-i", str(path),
-           "-frames:v", str(count), "-f", "rawvideo", "-pix_fmt", "rgb24", "-"]
-    res = subprocess.run(cmd, capture_output=True, env=_env())
+    # After the seek, episode frame k is at (start_s - seek) + k / fps: the span ends a quarter frame
+    # after frame count-1, so it keeps k = 0 .. count-1 and stops before the next episode's first frame.
+    span = (float(start_s) - seek) + (count - 0.5) / fps + 0.25 / fps
+    res = _decode(path, seek, span, count)
+    err = res.stderr.decode(errors="replace").strip()
     if res.returncode != 0:
-        raise DatasetError(f"{path}: ffmpeg could not decode it: {res.stderr.decode(errors='replace')[-300:]}")
+        raise DatasetError(f"{path}: ffmpeg could not decode it: {err[-300:]}")
+    if err:
+        first = err.splitlines()[0]
+        raise DatasetError(f"{path}: damaged video: ffmpeg reported decode errors from t={start_s:.3f}s "
+                           f"({len(err.splitlines())} lines; first: {first[:200]})")
     w, h = size
     n = len(res.stdout) // (w * h * 3)
-    if n < count:
-        raise DatasetError(f"{path}: has {n} frames from t={start_s:.3f}s, the episode needs {count}")
+    if n != count:
+        raise DatasetError(f"{path}: has {n} frames from t={start_s:.3f}s to the episode's end, the episode needs "
+                           f"{count} (a damaged or short video)")
     return np.frombuffer(res.stdout, np.uint8, count * h * w * 3).reshape(count, h, w, 3).copy()
+
+
+def _decode(path: Path, seek: float, span: float, count: int) -> subprocess.CompletedProcess:
+    def cmd(fps_mode: list[str]) -> list[str]:
+        return [ffmpeg_exe(), "-nostdin", "-loglevel", "error", "-ss", f"{seek:.6f}", "-i", str(path),
+                "-t", f"{span:.6f}", "-frames:v", str(count), *fps_mode, "-f", "rawvideo", "-pix_fmt", "rgb24", "-"]
+
+    res = subprocess.run(cmd(["-fps_mode", "passthrough"]), capture_output=True, env=_env())
+    if res.returncode != 0 and b"fps_mode" in res.stderr:  # ffmpeg < 5.1 spells it -vsync
+        res = subprocess.run(cmd(["-vsync", "passthrough"]), capture_output=True, env=_env())
+    return res
 
 
 @functools.lru_cache(maxsize=64)
