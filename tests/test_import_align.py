@@ -114,3 +114,65 @@ def test_tasks_info_names_every_task_even_with_one_instruction(tmp_path):
     assert sorted(info) == ["KITCHEN_SCENE3_turn_on_the_stove", "KITCHEN_SCENE8_turn_on_the_stove",
                             "LIVING_ROOM_SCENE1_pick_up_the_book"]
     assert info["LIVING_ROOM_SCENE1_pick_up_the_book"]["instruction"] == "pick up the book"
+
+
+class FakeLiberoEnv:
+    """Stands in for the LIBERO suite's env: the observation of state s encodes s[0] (the step index)."""
+
+    def __init__(self, task, image_size, log):
+        self.size, self.log = image_size, log
+        log.append(("make_env", task, image_size))
+
+    def observe_state(self, state):
+        t = float(state[0])
+        frame = np.full((self.size, self.size, 3), 10 * t, np.uint8)
+        return {"images": {"agentview": frame, "eye_in_hand": frame + 1}, "proprio": np.full(9, t, np.float32)}
+
+    def close(self):
+        self.log.append(("close",))
+
+
+def fake_suite(monkeypatch, log):
+    import baku.data.formats.libero_rerender as rr
+
+    class Suite:
+        def make_env(self, task, image_size=128):
+            return FakeLiberoEnv(task, image_size, log)
+
+    monkeypatch.setattr(rr, "libero_suite", lambda: Suite())
+
+
+def test_rerender_pairs_actions_with_the_state_before_them(tmp_path, monkeypatch):
+    log: list = []
+    fake_suite(monkeypatch, log)
+    write_timed(tmp_path / NAME)
+    cams = {"agentview_rgb": "front", "eye_in_hand_rgb": "wrist"}
+    opts = Hdf5Options(align="rerender", state=["states"], cameras=cams, progress=False)
+    import_hdf5(tmp_path / NAME, tmp_path / "out", opts)
+    s = EpisodeStore(tmp_path / "out")
+    assert s.info["import"]["align"] == "rerender" and s.info["import"]["flip"] == "none"
+    assert s.info["import"]["image_size"] == 8 == s.info["image_size"]  # the source frames' size
+    assert list(s.lengths) == [6, 4]  # no step dropped
+    ep = s.episode(0)
+    a = ep.actions[:, 0]
+    np.testing.assert_array_equal(a, np.arange(6))
+    np.testing.assert_array_equal(ep.images["front"][:, 0, 0, 0], 10 * a)  # rendered from states[t]
+    np.testing.assert_array_equal(ep.images["wrist"][:, 0, 0, 0], 10 * a + 1)
+    np.testing.assert_array_equal(ep.proprio, np.repeat(a[:, None], 9, axis=1))
+    np.testing.assert_array_equal(ep.state[:, 0], a)
+    assert log == [("make_env", "KITCHEN_SCENE3_turn_on_the_stove", 8), ("close",)]  # one env per file
+    with pytest.raises(DatasetError, match="--align rerender renders the image keys"):
+        import_hdf5(tmp_path / NAME, tmp_path / "o2", Hdf5Options(align="rerender", proprio=["ee_pos"]))
+
+
+def test_rerender_without_the_simulator_says_what_to_install(tmp_path, monkeypatch):
+    import baku.suites as suites
+
+    def missing(name):
+        raise ImportError("No module named 'libero'")
+
+    monkeypatch.setattr(suites, "get_suite", missing)
+    write_timed(tmp_path / NAME)
+    with pytest.raises(DatasetError, match=r"--align rerender needs the LIBERO simulator: pip install 'baku\[libero"):
+        import_hdf5(tmp_path / NAME, tmp_path / "out", Hdf5Options(align="rerender", progress=False))
+    assert not (tmp_path / "out").exists() and not (tmp_path / "out.partial").exists()
