@@ -4,8 +4,9 @@ Why this distribution: of the LIBERO packages on PyPI it is the one that install
 offline and headless from the registry alone (assets, BDDL files and the 50 fixed initial
 states per task are bundled; no prompt on import), with the usual ``libero.libero`` imports.
 It accepts Meta-World's ``mujoco==3.3.0``: over 120 steps of a fixed action sequence on three
-tasks its end-effector path equals MuJoCo 3.3.7's to 1e-7 m and the reference stack's
-(robosuite 1.4 + MuJoCo 2.3.7) to 0.4 mm (``benchmarks/libero_physics.py``), so both suites
+tasks its end-effector path equals MuJoCo 3.3.7's to 1e-9 m and the reference stack's
+(robosuite 1.4 + MuJoCo 2.3.7) to 3e-8 m on two tasks and 0.36 mm on the third, after a
+gripper contact (``benchmarks/libero_physics.py``), so both suites
 share one environment.
 
 The protocol (what LIBERO's own evaluation, openpi and LeRobot do):
