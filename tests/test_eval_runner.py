@@ -1,19 +1,22 @@
-"""Closed-loop evaluation of a tiny Meta-World policy: report files, seeds, worker processes, bad input."""
+"""Closed-loop evaluation of a tiny Meta-World policy: report files, seeds, worker processes, bad input;
+the suite-generic parts (protocol from the suite, tasks from tasks_info, cameras, envs per process,
+exact inference) on a fake suite without a simulator."""
 
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
-pytest.importorskip("metaworld")
-
-from baku.suites.base import DEMO_SEEDS, EVAL_SEEDS  # noqa: E402
+from baku.suites.base import DEMO_SEEDS, EVAL_SEEDS, Suite, SuiteEnv, SuiteError, TaskInfo
 
 
 @pytest.fixture(scope="module")
 def mw_checkpoint(tmp_path_factory):
     """A tiny BAKU trained for a few steps on 2 real drawer-close demos at 32x32."""
+    pytest.importorskip("metaworld")
     from baku.config import apply_overrides, preset
     from baku.suites.collect import CollectConfig, collect
     from baku.train.checkpoint import resolve
@@ -151,3 +154,155 @@ def test_eval_during_training_refuses_a_suite_without_simulator(tmp_path):
                                            "train.progress=false", "train.eval_every=1"])
     with pytest.raises(ConfigError, match="eval_every"):
         train(cfg)
+
+
+# --- the suite-generic runner, on a fake two-camera suite of one env per process ------------------------------
+
+FAKE_TASKS = {"bowl-a": "pick up the bowl", "bowl-b": "pick up the bowl", "plate": "put the plate away"}
+
+
+class FakeEnv(SuiteEnv):
+    live = 0
+    most_live = 0
+
+    def __init__(self, task: TaskInfo, image_size: int, images: bool):
+        self.task, self.image_size = task, image_size
+        self.cameras = ["agentview", "eye_in_hand"] if images else []
+        self.t = 0
+        FakeEnv.live += 1
+        FakeEnv.most_live = max(FakeEnv.most_live, FakeEnv.live)
+
+    def _obs(self):
+        return {"images": {c: np.zeros((self.image_size, self.image_size, 3), np.uint8) for c in self.cameras},
+                "proprio": np.zeros(2, np.float32), "state": np.zeros(2, np.float32),
+                "instruction": self.task.instruction}
+
+    def reset(self, seed: int):
+        self.t = 0
+        return self._obs()
+
+    def step(self, action):
+        self.t += 1
+        return self._obs(), False, {}
+
+    def expert_action(self):
+        return np.zeros(2, np.float32)
+
+    def close(self):
+        FakeEnv.live -= 1
+
+
+class FakeSuite(Suite):
+    name, action_dim, action_meaning, fps = "fakesim", 2, ["a", "b"], 10.0
+    max_horizon, default_episodes, envs_per_process = 20, 3, 1
+
+    def task_names(self):
+        return list(FAKE_TASKS)
+
+    def task_sets(self):
+        return {"all": list(FAKE_TASKS)}
+
+    def task(self, name):
+        if name not in FAKE_TASKS:
+            raise SuiteError(f"unknown task {name}")
+        return TaskInfo(name=name, instruction=FAKE_TASKS[name], camera="agentview", horizon=4)
+
+    def cameras_for(self, task):
+        return ["agentview", "eye_in_hand"]
+
+    def make_env(self, task, image_size=128, render="fast", camera=None, images=True):
+        return FakeEnv(self.task(task), image_size, images)
+
+
+class FakePolicy:
+    """The parts of ``baku.policy.Policy`` the runner uses; records the env ids of every call."""
+
+    def __init__(self, cameras=("agentview", "eye_in_hand"), image_size=16, tasks_info=True,
+                 instructions=("pick up the bowl",)):
+        info = {"suite": "fakesim", "image_size": image_size}
+        if tasks_info:
+            info["tasks_info"] = {t: {"name": t, "instruction": i} for t, i in FAKE_TASKS.items()}
+        self.cfg = SimpleNamespace(suite="fakesim", model=SimpleNamespace(prompt="text"))
+        self.meta = {"path": "fake", "step": 0, "dataset": {"info": info}}
+        self.spec = SimpleNamespace(instructions=list(instructions), image_size=image_size, fps=10.0)
+        self.model = SimpleNamespace(cameras=list(cameras))
+        self.mode, self.calls = "exp", []
+
+    def reset(self, num_envs=None, env_ids=None):
+        pass
+
+    def act(self, batch, env_ids):
+        assert all(len(v) == len(env_ids) for v in batch["images"].values())
+        self.calls.append(list(env_ids))
+        return np.zeros((len(env_ids), 2), np.float32)
+
+
+@pytest.fixture
+def fakesim(monkeypatch):
+    from baku.eval import runner
+    from baku.suites import base
+
+    monkeypatch.setitem(base._SUITES, "fakesim", FakeSuite)
+    monkeypatch.setattr(runner, "SIMULATED", (*runner.SIMULATED, "fakesim"))
+    FakeEnv.live = FakeEnv.most_live = 0
+
+
+def _run(policy, **kw):
+    from baku.eval.runner import EvalConfig, evaluate_policy
+
+    return evaluate_policy(policy, EvalConfig(**{"workers": 0, "videos": 0, "progress": False, **kw}))
+
+
+def test_simulated_suites_come_from_the_registry():
+    from baku.eval.runner import SIMULATED
+    from baku.suites import _MODULES
+
+    assert set(SIMULATED) == set(_MODULES) and "metaworld" in SIMULATED  # and libero, once registered
+
+
+def test_protocol_from_the_suite_and_tasks_from_tasks_info(fakesim):
+    res = _run(FakePolicy())
+    # both tasks of the shared instruction, from tasks_info (an instruction -> task map would keep one)
+    assert list(res["tasks"]) == ["bowl-a", "bowl-b"]
+    assert res["episodes_per_task"] == 3 and all(r["episodes"] == 3 for r in res["tasks"].values())
+    assert res["timing"]["envs"] == 1 and FakeEnv.most_live == 1  # envs_per_process: one env in this process
+    assert res["settings"]["inference"] == "exact"  # one env per process: exact inference costs nothing
+    assert _run(FakePolicy(), horizon=20)["tasks"]["bowl-a"]["mean_length"] == 20
+    with pytest.raises(SuiteError, match=r"\[1, 20\]"):
+        _run(FakePolicy(), horizon=21)
+    with pytest.raises(SuiteError, match="at most 1 env.*--workers 2"):
+        _run(FakePolicy(), envs=2)
+
+
+def test_shared_instruction_without_tasks_info_asks_for_tasks(fakesim):
+    with pytest.raises(SuiteError, match="bowl-a, bowl-b.*--tasks"):
+        _run(FakePolicy(tasks_info=False))
+    res = _run(FakePolicy(tasks_info=False), tasks="bowl-b", episodes=1)
+    assert list(res["tasks"]) == ["bowl-b"]
+    res = _run(FakePolicy(tasks_info=False, instructions=["put the plate away"]), episodes=1)
+    assert list(res["tasks"]) == ["plate"]  # one task per instruction: no --tasks needed
+
+
+def test_cameras_and_image_size_must_fit_the_suite(fakesim):
+    with pytest.raises(SuiteError, match="cameras pixels.*renders cameras agentview, eye_in_hand, not pixels"):
+        _run(FakePolicy(cameras=["pixels"]))
+    with pytest.raises(SuiteError, match="4x4 images.*8 to 1024"):
+        _run(FakePolicy(image_size=4))
+
+
+def test_exact_inference_calls_the_policy_one_env_at_a_time(fakesim, monkeypatch):
+    from baku.eval.runner import EvalConfig, env_slots
+
+    monkeypatch.setattr(FakeSuite, "envs_per_process", None)
+    batched, exact = FakePolicy(), FakePolicy()
+    _run(batched, envs=3, episodes=3, exact=False)
+    _run(exact, envs=3, episodes=3)  # no longer one env per process: exact only when asked
+    assert max(map(len, batched.calls)) == 3 and max(map(len, exact.calls)) == 3
+    one = FakePolicy()
+    res = _run(one, envs=3, episodes=3, exact=True)
+    assert res["settings"]["inference"] == "exact" and set(map(len, one.calls)) == {1}
+    assert len(one.calls) == len(batched.calls) * 3  # every step of every env, singly
+    assert env_slots(FakeSuite(), EvalConfig(workers=3), 100) == (10, 3)
+    monkeypatch.setattr(FakeSuite, "envs_per_process", 2)
+    assert env_slots(FakeSuite(), EvalConfig(workers=3), 100) == (6, 3)
+    assert env_slots(FakeSuite(), EvalConfig(workers=0), 100) == (2, 0)

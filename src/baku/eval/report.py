@@ -3,7 +3,8 @@
 Layout::
 
     REPORT/
-      results.json       everything ``evaluate_policy`` returns (per-episode seeds and outcomes included)
+      results.json       everything ``evaluate_policy`` returns (per-episode seeds and outcomes included;
+                         ``settings`` and ``weights_sha256`` identify the run, as ``baku eval merge`` checks)
       results.md         per-task success with 95% Wilson intervals, the suite mean, the protocol
       success.png        per-task success bars with interval whiskers, the mean as a line
       videos/<task>_ep<k>_<success|failure>.mp4   one file per episode (the first few of each task)
@@ -16,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -48,6 +50,34 @@ class VideoWriter:
         return str(path)
 
 
+def collate(head: dict, s: dict, results: dict[str, list[dict]], timing: dict) -> dict[str, Any]:
+    """The results dict from per-episode rows ({task: [row]}) and the settings ``s``; shared by a run and
+    ``baku.eval.shard.merge_parts``, so a merged report is computed exactly as an unsharded one. Tasks
+    without rows (a shard that holds none of their episodes) are left out."""
+    from baku.eval.outcome import rule_summaries
+    from baku.eval.stats import summarize
+
+    per_task = {}
+    for t in s["tasks"]:
+        rows = sorted(results.get(t, []), key=lambda r: r["episode"])
+        if not rows:
+            continue
+        per_task[t] = {**summarize([r["success"] for r in rows]), "instruction": s["instructions"][t],
+                       "horizon": s["horizons"][t], "mean_length": float(np.mean([r["length"] for r in rows])),
+                       "by_rule": rule_summaries(rows, s["success"], summarize), "episodes_detail": rows}
+    every_row = [r for t in per_task for r in per_task[t]["episodes_detail"]]
+    everything = [r["success"] for r in every_row]
+    return {
+        "checkpoint": head.get("checkpoint"), "step": head.get("step"), "suite": s["suite"],
+        "weights_sha256": head.get("weights_sha256"),
+        "success_rule": s["success"], "by_rule": rule_summaries(every_row, s["success"], summarize),
+        "episodes_per_task": s["episodes"], "render": s["render"], "image_size": s["image_size"],
+        "seeds": f"eval seeds 1e9 + {s['seed_offset']} + k, k < {s['episodes']}",
+        "ensemble": head.get("ensemble", s["ensemble"]), "tasks": per_task, "mean": summarize(everything),
+        "settings": s, "timing": timing,
+    }
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:.0f}%"
 
@@ -72,7 +102,9 @@ def markdown(results: dict) -> str:
              + ("; every episode ran to its horizon, so both rules are given, from the same episodes"
                 if len(rules) > 1 else ""),
              f"- render setting: `{results['render']}`, {results['image_size']}x{results['image_size']} pixels, "
-             f"ensembling `{results.get('ensemble')}`", "",
+             f"ensembling `{results.get('ensemble')}`"
+             + (", per-env (exact) inference" if (results.get("settings") or {}).get("inference") == "exact" else ""),
+             "",
              "| task | instruction | " + " | ".join(f"success `{r}` (95% Wilson CI)" for r in rules)
              + " | mean length | horizon |", "|---|---|" + "---|" * len(rules) + "---|---|"]
     for t, r in results["tasks"].items():
@@ -82,7 +114,13 @@ def markdown(results: dict) -> str:
     by = results.get("by_rule") or {rule: m}
     lines.append("| **mean** | | " + " | ".join(_cell(by[x], bold=True) for x in rules) + " | | |")
     tm = results.get("timing", {})
-    if tm:
+    if tm.get("shards"):
+        lines += ["", f"Merged from {tm['shards']} shards: {tm['env_steps']} env steps in {tm['wall_s']:.0f} s of "
+                      f"evaluation in all (the longest shard {tm['longest_shard_s']:.0f} s, start-up not counted; "
+                      f"{tm['steps_per_s']:.0f} steps/s per shard including "
+                      f"{'rendering and ' if tm.get('rendered', True) else ''}inference, up to {tm['workers']} "
+                      f"worker processes and {tm['envs']} parallel envs per shard)."]
+    elif tm:
         lines += ["", f"Evaluation took {tm['wall_s']:.0f} s after {tm.get('startup_s', 0):.0f} s of start-up: "
                       f"{tm['env_steps']} env steps ({tm['steps_per_s']:.0f} steps/s including "
                       f"{'rendering and ' if tm.get('rendered', True) else ''}inference, "

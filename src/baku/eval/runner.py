@@ -1,10 +1,19 @@
 """Parallel closed-loop evaluation of a checkpoint in its simulated suite.
 
-Protocol (documented in docs/metaworld.md):
+Protocol (documented in docs/evaluation.md; Meta-World specifics in docs/metaworld.md):
 
+- **Suites.** Every simulated suite of ``baku.suites`` (Meta-World, LIBERO); the suite gives
+  the default episodes per task (``Suite.default_episodes``), the longest allowed horizon
+  (``max_horizon``), the cameras its envs render (``cameras_for``) and how many envs one
+  process may hold (``envs_per_process``; LIBERO 1: one robosuite render context per process).
+- **Tasks.** The checkpoint's trained tasks: the dataset's ``tasks_info`` names whose
+  instruction the checkpoint knows (several LIBERO-90 tasks share one instruction, so a map
+  instruction -> task would lose some); without ``tasks_info``, the suite's tasks of each
+  instruction (an instruction of several tasks is an error asking for ``--tasks``).
 - **Episodes.** ``episodes`` per task; episode ``k`` of every task starts from evaluation
   seed ``1e9 + seed_offset + k`` (``baku.suites.base.EVAL_SEEDS``), disjoint from every
   demonstration seed ([0, 1e6)). The same seeds for every checkpoint: paired comparisons.
+  (LIBERO maps the seed to one of the task's 50 fixed initial states, seed mod 50.)
 - **Horizon.** The task's horizon (Meta-World: the reference's 125 or 175 env steps, one
   policy decision per step), or ``horizon`` for every task.
 - **Success rule** (``baku.eval.outcome``). Meta-World's ``info["success"]`` is recomputed
@@ -14,6 +23,14 @@ Protocol (documented in docs/metaworld.md):
   reads); every episode runs to its horizon, so the report gives both rules' rates from the
   same episodes (``by_rule``), the deciding one as ``rate`` / ``mean``.
 - **Render settings** are taken from the training dataset's metadata and cannot differ.
+- **Sharding** (``shard=(K, N)``, ``baku.eval.shard``): only the pairs (task, k) with pair
+  index mod N == K run; the parts merge into the report of an unsharded run.
+- **Exact (per-env) inference** (``exact``; default on for sharded runs and suites of one env
+  per process): the policy runs on each env's observation alone (a batch of 1) with the torch
+  RNG seeded from the episode's seed and step, so an episode's actions do not depend on which
+  other episodes share the batch (CPU kernels round differently at different batch sizes, by
+  ~1e-7, enough to change a rollout now and then; sampling heads would draw other noise).
+  Off, the policy is batched over a worker's envs (faster: ~3x less inference time at 10 envs).
 - **Goal images** (``model.prompt=goal|intermediate_goal``): at each episode start a
   ``baku.goals.GoalProvider`` chooses one held-out demonstration of the task, drawn with the
   episode's evaluation seed (reproducible); every policy call gets each env's goal frame for
@@ -29,28 +46,33 @@ from __future__ import annotations
 
 import os
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from baku.eval.outcome import RULES, EpisodeOutcome, rule_summaries
-from baku.eval.stats import summarize
+from baku.eval.outcome import RULES, EpisodeOutcome
+from baku.eval.report import collate
+from baku.eval.shard import parse_shard, shard_pairs, weights_hash
+from baku.suites import _MODULES
 from baku.suites.base import SuiteError, eval_seed
 
-SIMULATED = ("metaworld",)
+SIMULATED = tuple(_MODULES)  # every suite with a simulator module (metaworld, libero)
+IMAGE_SIZES = (8, 1024)  # the square image sides an env renders
 
 
 @dataclass
 class EvalConfig:
     tasks: list[str] | str | None = None
     """Task names or a task set; None = every task the checkpoint was trained on."""
-    episodes: int = 10
+    episodes: int | None = None
+    """Episodes per task (None = the suite's ``default_episodes``: Meta-World 10, LIBERO 50)."""
     workers: int = 1
     """Env worker processes (0 = envs in this process)."""
     envs: int = 0
-    """Parallel env slots in all (0 = min(total episodes, 10))."""
+    """Parallel env slots in all (0 = min(total episodes, 10), at most ``envs_per_process`` per worker)."""
     horizon: int = 0
     """Episode length for every task (0 = each task's own horizon)."""
     success: str = "any"
@@ -68,6 +90,11 @@ class EvalConfig:
     dataset: str | None = None
     """Dataset holding the demonstrations for goal images (goal-conditioned policies; None = the
     checkpoint's recorded dataset)."""
+    shard: tuple[int, int] | str | None = None
+    """(K, N) or "K/N": run only shard K (0-based) of N (``baku.eval.shard``)."""
+    exact: bool | None = None
+    """Per-env inference, independent of batch composition (None = on for shards and for suites of one env
+    per process, where it costs nothing; see the module docstring)."""
     extra: dict = field(default_factory=dict)
 
 
@@ -82,35 +109,94 @@ def checkpoint_suite(policy) -> tuple[str, dict]:
     return suite, info
 
 
+def trained_tasks(policy, suite, info: dict, explicit: bool) -> list[str]:
+    """The suite tasks a checkpoint was trained on, in the order of its instructions.
+
+    From the dataset's ``tasks_info`` (task name -> instruction) when it has one: every task
+    whose instruction the checkpoint knows. Else from the suite's own instructions; an
+    instruction several suite tasks share is ambiguous, an error unless ``explicit`` (--tasks)."""
+    by_instr: dict[str, list[str]] = {}
+    tasks_info = info.get("tasks_info") or {}
+    if tasks_info:
+        for name, v in tasks_info.items():
+            canon = suite.canonical(str(v.get("name", name))) or suite.canonical(str(name))
+            if canon is not None:
+                by_instr.setdefault(v.get("instruction"), []).append(canon)
+    else:
+        for t in suite.task_names():
+            by_instr.setdefault(suite.task(t).instruction, []).append(t)
+        shared = {i: ts for i, ts in by_instr.items() if len(ts) > 1 and i in policy.spec.instructions}
+        if shared and not explicit:
+            lines = "; ".join(f"{i!r}: {', '.join(ts)}" for i, ts in shared.items())
+            raise SuiteError(f"the checkpoint's dataset records no task names (no tasks_info) and these instructions "
+                             f"belong to several {suite.name} tasks: {lines}. Pass the tasks with --tasks")
+    trained = list(dict.fromkeys(t for i in policy.spec.instructions for t in by_instr.get(i, [])))
+    if not trained:
+        raise SuiteError(f"none of the checkpoint's instructions belong to {suite.name} tasks: "
+                         f"{policy.spec.instructions}")
+    return trained
+
+
 def plan(policy, cfg: EvalConfig) -> dict[str, Any]:
-    """Resolve suite, tasks, horizons and render settings from the checkpoint and ``cfg``."""
+    """Resolve suite, tasks, episodes, horizons and render settings from the checkpoint and ``cfg``."""
     from baku.suites import get_suite
 
     suite_name, info = checkpoint_suite(policy)
     suite = get_suite(suite_name)
-    by_instr = {v["instruction"]: k for k, v in (info.get("tasks_info") or {}).items()}
-    by_instr = by_instr or suite.instruction_to_task()
-    trained = [by_instr[i] for i in policy.spec.instructions if i in by_instr]
-    if not trained:
-        raise SuiteError(f"none of the checkpoint's instructions belong to {suite_name} tasks: "
-                         f"{policy.spec.instructions}")
-    tasks = trained if cfg.tasks in (None, "", []) else suite.resolve_tasks(cfg.tasks)
+    explicit = cfg.tasks not in (None, "", [])
+    trained = trained_tasks(policy, suite, info, explicit)
+    tasks = suite.resolve_tasks(cfg.tasks) if explicit else trained
     unknown = [t for t in tasks if t not in trained]
     if unknown:
         raise SuiteError(f"the checkpoint was not trained on {', '.join(unknown)}; its tasks: {', '.join(trained)}")
-    if cfg.episodes < 1:
+    episodes = getattr(suite, "default_episodes", 10) if cfg.episodes is None else cfg.episodes
+    if episodes < 1:
         raise SuiteError("--episodes must be >= 1")
     if cfg.success not in RULES:
         raise SuiteError(f"success rule {cfg.success!r}: choose 'any' or 'last'")
-    if not 0 <= cfg.horizon <= 500:
-        raise SuiteError("--horizon must be in [1, 500] (Meta-World truncates at 500 steps), or 0 for per-task")
+    max_h = int(getattr(suite, "max_horizon", 500))
+    if not 0 <= cfg.horizon <= max_h:
+        raise SuiteError(f"--horizon must be in [1, {max_h}] ({suite_name} episodes run at most {max_h} steps), "
+                         "or 0 for per-task")
     image_size = int(info.get("image_size") or policy.spec.image_size)
     if policy.spec.image_size and image_size != policy.spec.image_size:
         raise SuiteError(f"dataset images are {image_size}px but the policy expects {policy.spec.image_size}px")
+    cams = list(policy.model.cameras)
+    if cams:
+        _check_cameras(policy, suite, suite_name, tasks, cams, image_size)
     horizons = {t: cfg.horizon or suite.task(t).horizon for t in tasks}
-    return {"suite": suite_name, "suite_obj": suite, "tasks": tasks, "horizons": horizons,
+    return {"suite": suite_name, "suite_obj": suite, "tasks": tasks, "horizons": horizons, "episodes": episodes,
             "render": info.get("render", "fast"), "image_size": image_size, "camera": info.get("camera_override"),
             "instructions": {t: suite.task(t).instruction for t in tasks}}
+
+
+def _check_cameras(policy, suite, suite_name: str, tasks: list[str], cams: list[str], image_size: int) -> None:
+    """SuiteError naming the checkpoint's and the suite's cameras / image size when they do not fit."""
+    where = f"checkpoint {policy.meta.get('path')} (cameras {', '.join(cams)}, {image_size}x{image_size} images)"
+    if not IMAGE_SIZES[0] <= image_size <= IMAGE_SIZES[1]:
+        raise SuiteError(f"{where}: {suite_name} envs render square images of {IMAGE_SIZES[0]} to {IMAGE_SIZES[1]} "
+                         "pixels")
+    cameras_for = getattr(suite, "cameras_for", None)
+    for t in tasks if cameras_for is not None else []:
+        have = list(cameras_for(t))
+        missing = [c for c in cams if c not in have]
+        if missing:
+            raise SuiteError(f"{where} does not match {suite_name}: task {t} renders cameras {', '.join(have)}, not "
+                             f"{', '.join(missing)}")
+
+
+def env_slots(suite, cfg: EvalConfig, n_jobs: int) -> tuple[int, int]:
+    """(env slots, worker processes) for ``n_jobs`` episodes; at most ``suite.envs_per_process`` envs per
+    process (workers=0: this process). SuiteError when an explicit ``envs`` needs more processes."""
+    n_slots = max(1, min(n_jobs, cfg.envs or 10))
+    cap = getattr(suite, "envs_per_process", None)
+    if cap:
+        limit = cap * max(1, cfg.workers)
+        if cfg.envs > limit:
+            raise SuiteError(f"--envs {cfg.envs}: {suite.name} holds at most {cap} env(s) per process, so "
+                             f"{cfg.envs} envs need --workers {-(-cfg.envs // cap)} (given {cfg.workers})")
+        n_slots = min(n_slots, limit)
+    return n_slots, max(0, min(cfg.workers, n_slots))
 
 
 def goal_provider(policy, cfg: EvalConfig, tasks: list[str]):
@@ -148,10 +234,19 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     from baku.eval.workers import LocalWorker, ProcessWorker, WorkerError
 
     p = plan(policy, cfg)
+    shard = parse_shard(cfg.shard)
+    exact = cfg.exact if cfg.exact is not None else (shard is not None or
+                                                     getattr(p["suite_obj"], "envs_per_process", None) == 1)
+    if shard is not None and not exact:
+        raise SuiteError("sharded evaluation uses exact (per-env) inference, so that the merged numbers equal an "
+                         "unsharded run's; drop --no-exact")
     goals = goal_provider(policy, cfg, p["tasks"])
-    jobs = [(t, k, eval_seed(cfg.seed_offset + k)) for t in p["tasks"] for k in range(cfg.episodes)]
-    n_slots = max(1, min(len(jobs), cfg.envs or 10))
-    n_workers = max(0, min(cfg.workers, n_slots))
+    pairs = shard_pairs(p["tasks"], p["episodes"], shard)
+    if not pairs:
+        raise SuiteError(f"shard {shard[0]}/{shard[1]} holds no episode: only {p['episodes'] * len(p['tasks'])} "
+                         "(task, episode) pairs; use fewer shards")
+    jobs = [(t, k, eval_seed(cfg.seed_offset + k)) for t, k in pairs]
+    n_slots, n_workers = env_slots(p["suite_obj"], cfg, len(jobs))
     torch.set_num_threads(cfg.threads or (1 if n_workers else max(1, os.cpu_count() or 1)))
     if cfg.ensemble:
         policy.mode = cfg.ensemble
@@ -168,7 +263,9 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     queue = list(reversed(jobs))
     slot_job: dict[int, dict] = {}
     t_start, env_steps = time.perf_counter(), 0
-    bar = tqdm(total=len(jobs), desc=f"eval {p['suite']}", unit="ep", disable=not cfg.progress, dynamic_ncols=True)
+    desc = f"eval {p['suite']}" + (f" shard {shard[0]}/{shard[1]}" if shard else "")
+    # tqdm's own fields give elapsed<ETA and episodes/s; the postfix adds success so far and env steps/s.
+    bar = tqdm(total=len(jobs), desc=desc, unit="ep", disable=not cfg.progress, dynamic_ncols=True)
     try:
         try:
             workers = [(LocalWorker if n_workers == 0 else ProcessWorker)(*args) for _ in groups]
@@ -188,6 +285,18 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                 slot_job[slot]["goal_episode"] = goals.reset(slot, task, seed=seed)
             policy.reset(env_ids=[slot])
             return ("reset", slot, task, seed)
+
+        shown = [0.0]
+
+        def postfix(force: bool = False) -> None:
+            # env steps/s between episode ends too: a LIBERO episode is minutes on a small machine
+            now = time.perf_counter()
+            if not cfg.progress or (not force and now - shown[0] < 2.0):
+                return
+            shown[0] = now
+            done = sum(len(v) for v in results.values())
+            wins = sum(r["success"] for v in results.values() for r in v)
+            bar.set_postfix(success=f"{wins / done:.2f}" if done else "-", steps_s=f"{env_steps / (now - t0):.0f}")
 
         pending = []
         for w, slots in zip(workers, groups):
@@ -213,9 +322,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                     if j["outcome"].done:
                         _finish(j, results, videos)
                         bar.update(1)
-                        done = sum(len(v) for v in results.values())
-                        bar.set_postfix(success=f"{sum(r['success'] for v in results.values() for r in v) / done:.2f}",
-                                        steps_s=f"{env_steps / (time.perf_counter() - t0):.0f}")
+                        postfix(force=True)
                         nxt = start(slot)
                         if nxt is not None:
                             cmds.append(nxt)
@@ -231,22 +338,61 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                     if goals is not None:  # [N, V, H, W, 3]: each env's goal at its own step
                         g = np.stack([goals.goal(s, slot_job[s]["t"]) for s in act_slots])
                         batch["goal_images"] = {c: g[:, i] for i, c in enumerate(goals.cameras)}
-                    actions = policy.act(batch, env_ids=act_slots)
+                    if exact:  # one env at a time, the RNG a function of (episode seed, step)
+                        actions = []
+                        for i, s in enumerate(act_slots):
+                            j = slot_job[s]
+                            torch.manual_seed(_row_seed(j["task"], j["seed"], j["t"]))
+                            actions.append(policy.act(_row(batch, i), env_ids=[s])[0])
+                    else:
+                        actions = policy.act(batch, env_ids=act_slots)
                     for slot, a in zip(act_slots, actions):
                         slot_job[slot]["t"] += 1
                         cmds.append(("step", slot, a))
                 pending[wi] = bool(cmds)
                 if cmds:
                     w.send(cmds)
+                postfix()
     finally:
         bar.close()
         for w in workers:
             w.close()
     wall = time.perf_counter() - t0
-    out = _collate(policy, p, cfg, results, wall, env_steps, n_workers, n_slots, t0 - t_start)
+    timing = {"wall_s": wall, "env_steps": env_steps, "steps_per_s": env_steps / wall if wall else 0.0,
+              "episodes_per_min": 60 * len(jobs) / wall if wall else 0.0, "workers": n_workers, "envs": n_slots,
+              "startup_s": t0 - t_start, "rendered": bool(policy.model.cameras),
+              "threads": torch.get_num_threads()}
+    goal = None if goals is None else {"prompt": policy.cfg.model.prompt,
+                                       "goal_k": goals.k if goals.mode == "intermediate_goal" else None}
+    settings = {"suite": p["suite"], "tasks": p["tasks"], "episodes": p["episodes"], "seed_offset": cfg.seed_offset,
+                "horizons": p["horizons"], "success": cfg.success, "ensemble": policy.mode, "render": p["render"],
+                "image_size": p["image_size"], "camera": p["camera"], "goal": goal,
+                "inference": "exact" if exact else "batched", "instructions": p["instructions"]}
+    head = {"checkpoint": policy.meta.get("path"), "step": policy.meta.get("step"), "suite": p["suite"],
+            "weights_sha256": weights_hash(policy.meta.get("path")), "ensemble": policy.mode}
+    out = collate(head, settings, results, timing)
     if goals is not None:
-        out["goals"] = {"prompt": policy.cfg.model.prompt, "dataset": str(goals.store.root),
-                        "goal_k": goals.k if goals.mode == "intermediate_goal" else None}
+        out["goals"] = {**goal, "dataset": str(goals.store.root)}
+    if shard is not None:
+        out["shard"] = {"index": shard[0], "count": shard[1], "pairs": [[t, k] for t, k in pairs]}
+    return out
+
+
+def _row_seed(task: str, seed: int, t: int) -> int:
+    """The torch seed of one env's policy call: a function of its task, episode seed and step alone."""
+    return (zlib.crc32(task.encode()) * 1_000_000_007 + seed * 1_000_003 + t) % (2 ** 63)
+
+
+def _row(batch: dict, i: int) -> dict:
+    """Row ``i`` of a policy batch, as a batch of one."""
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, dict):
+            out[k] = {c: a[i:i + 1] for c, a in v.items()}
+        elif isinstance(v, list):
+            out[k] = v[i:i + 1]
+        else:
+            out[k] = v[i:i + 1]
     return out
 
 
@@ -261,42 +407,21 @@ def _finish(j: dict, results: dict, videos) -> None:
     results[j["task"]].append(row)
 
 
-def _collate(policy, p: dict, cfg: EvalConfig, results: dict, wall: float, env_steps: int, n_workers: int,
-             n_slots: int, startup: float) -> dict[str, Any]:
-    per_task = {}
-    for t in p["tasks"]:
-        rows = sorted(results[t], key=lambda r: r["episode"])
-        per_task[t] = {**summarize([r["success"] for r in rows]), "instruction": p["instructions"][t],
-                       "horizon": p["horizons"][t], "mean_length": float(np.mean([r["length"] for r in rows])),
-                       "by_rule": rule_summaries(rows, cfg.success, summarize), "episodes_detail": rows}
-    every_row = [r for t in p["tasks"] for r in results[t]]
-    everything = [r["success"] for r in every_row]
-    n_eps = len(everything)
-    return {
-        "checkpoint": policy.meta.get("path"), "step": policy.meta.get("step"), "suite": p["suite"],
-        "success_rule": cfg.success, "by_rule": rule_summaries(every_row, cfg.success, summarize),
-        "episodes_per_task": cfg.episodes, "render": p["render"],
-        "image_size": p["image_size"], "seeds": f"eval seeds 1e9 + {cfg.seed_offset} + k, k < {cfg.episodes}",
-        "ensemble": policy.mode, "tasks": per_task, "mean": summarize(everything),
-        "timing": {"wall_s": wall, "env_steps": env_steps, "steps_per_s": env_steps / wall if wall else 0.0,
-                   "episodes_per_min": 60 * n_eps / wall if wall else 0.0, "workers": n_workers, "envs": n_slots,
-                   "startup_s": startup, "rendered": bool(policy.model.cameras)},
-    }
-
-
-def evaluate_checkpoint(ckpt_path: str | os.PathLike, tasks: list[str] | str | None = None, episodes: int = 10,
-                        out: str | os.PathLike | None = None, **kw) -> dict[str, Any]:
+def evaluate_checkpoint(ckpt_path: str | os.PathLike, tasks: list[str] | str | None = None,
+                        episodes: int | None = None, out: str | os.PathLike | None = None, **kw) -> dict[str, Any]:
     """Load a checkpoint, evaluate it, write the report folder if ``out`` is given; returns results.
 
     Safe to call in a separate process during training (``baku.eval.background``); ``kw``
-    are ``EvalConfig`` fields (workers, envs, horizon, success, videos, seed_offset, ...).
+    are ``EvalConfig`` fields (workers, envs, horizon, success, videos, seed_offset, shard, exact, ...).
+    A shard (``shard="K/N"``) writes ``out/shard-K-of-N.json`` instead of the report (``baku.eval.shard``).
     """
     from baku.eval.report import write_report
+    from baku.eval.shard import write_part
     from baku.policy import Policy
 
     policy = Policy.from_checkpoint(ckpt_path)
     cfg = EvalConfig(tasks=tasks, episodes=episodes, out=str(out or ""), **kw)
     results = evaluate_policy(policy, cfg)
     if out:
-        results["report"] = write_report(results, out)
+        results["report"] = {"part": write_part(results, out)} if "shard" in results else write_report(results, out)
     return results
