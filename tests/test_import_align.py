@@ -136,6 +136,10 @@ def fake_suite(monkeypatch, log):
     import baku.data.formats.libero_rerender as rr
 
     class Suite:
+        def task(self, name):
+            if "SCENE" not in name:
+                raise KeyError(f"unknown LIBERO task {name!r}")
+
         def make_env(self, task, image_size=128):
             return FakeLiberoEnv(task, image_size, log)
 
@@ -161,6 +165,10 @@ def test_rerender_pairs_actions_with_the_state_before_them(tmp_path, monkeypatch
     np.testing.assert_array_equal(ep.proprio, np.repeat(a[:, None], 9, axis=1))
     np.testing.assert_array_equal(ep.state[:, 0], a)
     assert log == [("make_env", "KITCHEN_SCENE3_turn_on_the_stove", 8), ("close",)]  # one env per file
+    write_timed(tmp_path / "pick_up_the_cup_demo.hdf5")
+    with pytest.raises(DatasetError, match=r"cup_demo.hdf5: task 'pick_up_the_cup' .* is not a LIBERO task"):
+        import_hdf5(tmp_path / "pick_up_the_cup_demo.hdf5", tmp_path / "o3", Hdf5Options(align="rerender"))
+    assert not (tmp_path / "o3.partial").exists()
     with pytest.raises(DatasetError, match="--align rerender renders the image keys"):
         import_hdf5(tmp_path / NAME, tmp_path / "o2", Hdf5Options(align="rerender", proprio=["ee_pos"]))
 

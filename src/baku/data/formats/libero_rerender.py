@@ -46,6 +46,15 @@ class Rerenderer:
         self.task: str | None = None
         self.env = None
 
+    def check_task(self, task: str, source: str) -> None:
+        """Before writing: the file's task must be one the suite can build (its name comes from the file name)."""
+        try:
+            self.suite.task(task)
+        except Exception as e:
+            raise DatasetError(f"{source}: task {task!r} (the file name less _demo) is not a LIBERO task, so it "
+                               f"cannot be re-rendered ({str(e)[:200]}...); rename the file or use --align shift"
+                               ) from None
+
     def _env_for(self, task: str, where: str):
         if task != self.task:
             self.close()

@@ -185,6 +185,8 @@ def import_hdf5(src: str | Path, out: str | Path, opts: Hdf5Options | None = Non
         from baku.data.formats.libero_rerender import Rerenderer
 
         renderer = Rerenderer(image_size)  # fails here, before writing, when the simulator is missing
+        for p in plans:
+            renderer.check_task(p.task, p.source)
         opts = Hdf5Options(**{**opts.__dict__, "image_size": image_size})
     preset = PRESETS[opts.preset]
     tasks = {p.task: {"name": p.task, "instruction": p.instruction} for p in plans}
