@@ -56,6 +56,24 @@ def test_eval_writes_report_files(mw_checkpoint, tmp_path):
     assert all(e["length"] <= 12 for e in saved["tasks"]["drawer-close-v3"]["episodes_detail"])
 
 
+def test_sharded_pixel_eval_merges_videos_into_the_report(mw_checkpoint, tmp_path):
+    from baku.eval.runner import evaluate_checkpoint
+    from baku.eval.shard import merge_parts
+
+    ckpt, _ = mw_checkpoint
+    kw = dict(episodes=3, workers=0, videos=2, horizon=3, progress=False)
+    for k in range(2):  # each shard in its own folder, as on separate machines
+        evaluate_checkpoint(ckpt, out=tmp_path / f"s{k}", shard=(k, 2), **kw)
+    assert sorted(p.name[:20] for p in (tmp_path / "s0" / "videos").glob("*.mp4")) == ["drawer-close-v3_ep00"]
+    merged = merge_parts([str(tmp_path / "s0"), str(tmp_path / "s1")], tmp_path / "m")
+    rows = merged["tasks"]["drawer-close-v3"]["episodes_detail"]
+    assert [r["episode"] for r in rows] == [0, 1, 2] and [r["seed"] for r in rows] == list(EVAL_SEEDS[:3])
+    videos = sorted((tmp_path / "m" / "videos").glob("*.mp4"))
+    assert [v.name[:20] for v in videos] == ["drawer-close-v3_ep00", "drawer-close-v3_ep01"]
+    assert [r.get("video") for r in rows[:2]] == [str(v) for v in videos] and "video" not in rows[2]
+    assert json.loads((tmp_path / "m" / "results.json").read_text())["report"]["videos"] == [str(v) for v in videos]
+
+
 def test_eval_and_demo_seeds_never_overlap(mw_checkpoint):
     from baku.data.store import EpisodeStore
     from baku.eval.runner import evaluate_checkpoint
