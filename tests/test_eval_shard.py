@@ -59,8 +59,7 @@ def mw_state_checkpoint(tmp_path_factory):
     return resolve(train(cfg))
 
 
-@pytest.fixture
-def action_log(monkeypatch):
+def _log_actions(mp: pytest.MonkeyPatch) -> dict[tuple, list[bytes]]:
     """{(task, seed): [action bytes per step]}: what every episode sent to its env (in-process workers)."""
     from baku.eval import workers
 
@@ -77,8 +76,22 @@ def action_log(monkeypatch):
                 log[current[cmd[1]]].append(bytes(memoryview(cmd[2].astype("float32").copy())))
         return real(self, commands)
 
-    monkeypatch.setattr(workers.EnvHost, "handle", handle)
+    mp.setattr(workers.EnvHost, "handle", handle)
     return log
+
+
+KW = dict(tasks=TASKS, episodes=3, workers=0, videos=0, horizon=15, progress=False, seed_offset=3)
+
+
+@pytest.fixture(scope="module")
+def unsharded(mw_state_checkpoint, tmp_path_factory):
+    """(results, action log) of the unsharded exact run with 4 envs."""
+    from baku.eval.runner import evaluate_checkpoint
+
+    with pytest.MonkeyPatch.context() as mp:
+        log = _log_actions(mp)
+        res = evaluate_checkpoint(mw_state_checkpoint, out=tmp_path_factory.mktemp("whole"), envs=4, exact=True, **KW)
+    return res, dict(log)
 
 
 def _numbers(res: dict) -> dict:
@@ -90,18 +103,16 @@ def _numbers(res: dict) -> dict:
 
 
 @pytest.mark.parametrize("n", [2, 3])
-def test_merged_shards_equal_an_unsharded_run(mw_state_checkpoint, tmp_path, action_log, n):
+def test_merged_shards_equal_an_unsharded_run(mw_state_checkpoint, unsharded, tmp_path, monkeypatch, n):
     from baku.eval.runner import evaluate_checkpoint
     from baku.eval.shard import merge_parts
 
-    kw = dict(tasks=TASKS, episodes=3, workers=0, videos=0, horizon=15, progress=False, seed_offset=3)
-    whole = evaluate_checkpoint(mw_state_checkpoint, out=tmp_path / "whole", envs=4, exact=True, **kw)
-    whole_actions = dict(action_log)
-    action_log.clear()
+    whole, whole_actions = unsharded
+    action_log = _log_actions(monkeypatch)
     parts = tmp_path / "parts"
     covered = []
     for k in range(n):  # 2 envs per shard: other batch neighbours, other env reuse than the whole run
-        part = evaluate_checkpoint(mw_state_checkpoint, out=parts, envs=2, shard=f"{k}/{n}", **kw)
+        part = evaluate_checkpoint(mw_state_checkpoint, out=parts, envs=2, shard=f"{k}/{n}", **KW)
         assert part["shard"]["index"] == k and part["settings"]["inference"] == "exact"
         covered += [tuple(p) for p in part["shard"]["pairs"]]
         assert (parts / f"shard-{k}-of-{n}.json").exists()
