@@ -27,7 +27,7 @@ Protocol (documented in docs/evaluation.md; Meta-World specifics in docs/metawor
   index mod N == K run; the parts merge into the report of an unsharded run.
 - **Exact (per-env) inference** (``exact``; default on for sharded runs and suites of one env
   per process): the policy runs on each env's observation alone (a batch of 1) with the torch
-  RNG seeded from the episode's seed and step, so an episode's actions do not depend on which
+  RNG seeded from the task, episode seed and step, so an episode's actions do not depend on which
   other episodes share the batch (CPU kernels round differently at different batch sizes, by
   ~1e-7, enough to change a rollout now and then; sampling heads would draw other noise).
   Off, the policy is batched over a worker's envs (faster: ~3x less inference time at 10 envs).
