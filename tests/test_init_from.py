@@ -126,6 +126,19 @@ def test_same_robot_loads_the_head_too(source):
     assert not torch.equal(own["normalizer.actions_offset"], src["normalizer.actions_offset"])
 
 
+def test_a_loaded_fitted_head_keeps_its_bins(source, tmp_path):
+    """BeT: the head loads with its k-means bins and is not re-fitted (its offsets belong to those bins)."""
+    _, data = source
+    bet = ["model.head=bet", "model.bet_bins=4", "model.bet_kmeans_iters=5", f"train.out_dir={tmp_path}"]
+    src_run = train(_cfg(data, *bet, "train.run_name=bet", "train.steps=2"))
+    other = make_toy_dataset(tmp_path / "toy3", episodes_per_task=2, length=(10, 12), seed=7)
+    model = _build(_cfg(other, *bet, f"train.init_from={src_run}")).model
+    assert model.head.needs_fit()
+    report = init_from(model, model.cfg, src_run)
+    assert not report.reinitialized and not model.head.needs_fit()
+    assert torch.equal(model.head.centers, load_weights(src_run)["head.centers"])
+
+
 def test_architecture_mismatch_is_an_error_unless_not_strict(source, new_data):
     run, _ = source
     model = _build(_cfg(new_data, "model.hidden_dim=32", f"train.init_from={run}")).model

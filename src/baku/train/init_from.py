@@ -21,9 +21,10 @@ Every tensor of the new model falls in one of four groups, decided here and repo
 
 A loaded fitted head (BeT k-means bins, VQ-BeT VQ-VAE) keeps its fitted stage and is not re-fitted:
 its classifier and offsets were trained against those bins. The optimizer starts fresh (AdamW moments
-belong to the source's data and learning-rate schedule; the authors' code also starts fine-tuning with
-new optimizers). A run resumed with ``--resume`` continues from its own checkpoint and never reads the
-source again; its checkpoints carry the original run's record forward.
+belong to the source's data and learning-rate schedule). Both as the authors' ``load_bc=true
+bc_weight=...``, which loads a snapshot with new optimizers and keeps its fitted k-means / VQ-VAE.
+A run resumed with ``--resume`` continues from its own checkpoint and never reads the source again;
+its checkpoints carry the original run's record forward.
 """
 
 from __future__ import annotations
