@@ -13,6 +13,7 @@ from baku.cli import main as cli
 from baku.config import ConfigError, apply_overrides, preset
 from baku.data.store import DatasetError, DatasetWriter, Episode, EpisodeStore
 from baku.data.synthetic import make_toy_dataset
+from baku.eval.runner import checkpoint_suite
 from baku.policy import ObservationError, Policy
 from baku.train.build import build
 from baku.train.checkpoint import read_meta
@@ -52,6 +53,7 @@ def test_tiny_on_imported_libero_and_lerobot(tmp_path):
     assert cli(["import", "libero", str(tmp_path / "libero"), "--out", str(tmp_path / "l10")]) == 0
     assert EpisodeStore(tmp_path / "l10").keys["images.agentview"]["shape"] == [48, 48, 3]
     assert _train_tiny(tmp_path / "l10", tmp_path, "libero")["model"]["image_size"] == 48
+    assert checkpoint_suite(Policy.from_checkpoint(tmp_path / "libero"))[0] == "libero"  # baku eval's suite
 
     pytest.importorskip("pyarrow")
     from test_formats_lerobot import write_lerobot_v3

@@ -277,8 +277,9 @@ PRESETS: dict[str, typing.Callable[[], Config]] = {
                            train__steps=2_000_000, train__batch_size=128),
     "xarm": lambda: _preset(preset="xarm", suite="xarm", demos_per_task=15, model__image_size=128, data__chunk=20,
                             data__goal_jitter=9, train__steps=200_000, train__batch_size=64),
-    # Small and fast: the synthetic toy task used by tests and the offline demo.
-    "tiny": lambda: _preset(preset="tiny", suite="synthetic", model__image_size=0, model__n_layer=2,
+    # Small and fast: the synthetic toy task used by tests and the offline demo, or a first try on any data:
+    # the image size and the suite (for baku eval) are the dataset's.
+    "tiny": lambda: _preset(preset="tiny", suite="custom", model__image_size=0, model__n_layer=2,
                             model__hidden_dim=64, model__repr_dim=64, model__head_hidden=64, model__dropout=0.0,
                             data__chunk=4, train__steps=300, train__batch_size=32, train__log_every=25,
                             train__save_every=100, data__val_fraction=0.1),
