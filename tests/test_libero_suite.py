@@ -75,6 +75,8 @@ def test_reset_starts_from_init_state_seed_mod_50(env10):
     """Seed k and 1e9 + k (eval episode k) start from init state k: the same first observation."""
     states = init_states(env10.task.name)
     a = env10.reset(3)
+    for _ in range(3):  # an episode's start must not depend on what the env did before
+        env10.step(np.array([0.8, -0.5, 0.5, 0.2, 0, 0, 1], dtype=np.float32))
     b = env10.reset(1_000_000_003)
     c = env10.reset(4)
     np.testing.assert_array_equal(a["images"]["agentview"], b["images"]["agentview"])

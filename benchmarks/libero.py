@@ -1,0 +1,242 @@
+"""LIBERO end to end: the paper's protocol as a command (a GPU job), and a CPU smoke of the whole path.
+
+    # What runs here (2 CPU cores, minutes): record a few demonstrations in the official LIBERO
+    # HDF5 layout from real env rollouts, `baku import libero` them, train briefly, evaluate a few
+    # tasks x episodes in the real simulator; prints a table of timings and writes JSON.
+    python benchmarks/libero.py smoke --out benchmarks/results/libero-smoke
+
+    # The paper's protocol for a user who has the official files (LIBERO's datasets/libero_90/
+    # *_demo.hdf5; they cannot be downloaded on our machines): import, train 600k steps x batch 64,
+    # evaluate 50 episodes per task (one per fixed init state), sharded over N machines.
+    python benchmarks/libero.py paper --data ~/LIBERO/datasets/libero_90 --suite libero_90 --dry-run
+
+The smoke's demonstrations are not an expert's (LIBERO has no scripted experts; its demos are
+human teleoperation): each is a smooth random end-effector motion from the task's init states,
+so the smoke measures the path and its costs, not success. Its success rate is expected to be 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+# Run as `python benchmarks/libero.py`, Python puts this folder first on sys.path, where this file
+# would shadow the `libero` package itself: drop it, and load the sibling machine.py by path.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+
+def _machine():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("baku_bench_machine", _HERE / "machine.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+load_info, machine_info, quiet_label = (getattr(_machine(), n) for n in ("load_info", "machine_info", "quiet_label"))
+
+BAKU = [sys.executable, "-m", "baku"]
+CAP_INDEX = 5  # LIBERO's create_dataset.py skips the first 5 steps (force sensor settling)
+
+
+def record_official(path: Path, task: str, demos: int, steps: int, image_size: int = 128, seed: int = 0) -> dict:
+    """Roll out ``demos`` smooth random motions of ``task`` and write them as LIBERO's create_dataset.py does.
+
+    Per step j (of the kept ones): ``states[j]`` is the sim state *before* ``actions[j]``, every
+    ``obs/*[j]`` the observation returned by ``env.step(actions[j])`` (after it), images upside
+    down as the renderer returns them (``macros_image_convention = opengl``).
+    """
+    import h5py
+
+    from baku.suites import get_suite
+    from baku.suites.libero import catalogue, init_states
+
+    suite = get_suite("libero")
+    info = suite.task(task)
+    env = suite.make_env(task, image_size=image_size)
+    inner = env._env  # LIBERO's ControlEnv: the recorder writes what the raw env returns
+    rng = np.random.default_rng(seed)
+    t0, n = time.perf_counter(), 0
+    with h5py.File(path, "w") as f:
+        grp = f.create_group("data")
+        bddl = catalogue()[info.name]["bddl"]
+        grp.attrs["problem_info"] = json.dumps({"problem_name": "libero", "domain_name": "robosuite",
+                                                "language_instruction": info.instruction})
+        grp.attrs["bddl_file_name"] = bddl
+        grp.attrs["env_args"] = json.dumps({"type": 1, "env_name": info.name, "bddl_file": bddl,
+                                            "env_kwargs": {"camera_heights": image_size}})
+        grp.attrs["macros_image_convention"] = "opengl"
+        total = 0
+        for d in range(demos):
+            inner.reset()
+            inner.set_init_state(init_states(info.name)[d % 50])
+            phase = rng.uniform(0, 2 * np.pi, size=6)
+            rows: dict[str, list] = {k: [] for k in ("states", "actions", "agentview_rgb", "eye_in_hand_rgb",
+                                                     "joint_states", "gripper_states", "ee_pos", "ee_ori")}
+            for j in range(steps + CAP_INDEX):
+                a = np.concatenate([0.6 * np.sin(j / 9 + phase), [1.0 if j > steps // 2 else -1.0]])
+                a[3:6] *= 0.2
+                before = inner.get_sim_state().copy()
+                obs, _, _, _ = inner.step(a)
+                n += 1
+                if j < CAP_INDEX:
+                    continue
+                rows["states"].append(before)
+                rows["actions"].append(a)
+                rows["agentview_rgb"].append(obs["agentview_image"])
+                rows["eye_in_hand_rgb"].append(obs["robot0_eye_in_hand_image"])
+                rows["joint_states"].append(obs["robot0_joint_pos"])
+                rows["gripper_states"].append(obs["robot0_gripper_qpos"])
+                rows["ee_pos"].append(obs["robot0_eef_pos"])
+                rows["ee_ori"].append(obs["robot0_eef_quat"][:3])
+            demo = grp.create_group(f"demo_{d}")
+            obs_grp = demo.create_group("obs")
+            for k in ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "ee_pos", "ee_ori"):
+                obs_grp.create_dataset(k, data=np.stack(rows[k]))
+            demo.create_dataset("actions", data=np.stack(rows["actions"]))
+            demo.create_dataset("states", data=np.stack(rows["states"]))
+            done = np.zeros(steps, dtype=np.uint8)
+            done[-1] = 1
+            demo.create_dataset("rewards", data=done)
+            demo.create_dataset("dones", data=done)
+            demo.attrs["num_samples"] = steps
+            demo.attrs["init_state"] = rows["states"][0]
+            total += steps
+        grp.attrs["num_demos"] = demos
+        grp.attrs["total"] = total
+    env.close()
+    return {"task": info.name, "env_steps": n, "seconds": time.perf_counter() - t0}
+
+
+def run(cmd: list[str], log: Path) -> float:
+    print("$", " ".join(shlex.quote(c) for c in cmd), flush=True)
+    t0 = time.perf_counter()
+    with log.open("a") as f:
+        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT)
+    if proc.returncode:
+        raise SystemExit(f"command failed (exit {proc.returncode}); see {log}")
+    return time.perf_counter() - t0
+
+
+def smoke(args) -> None:
+    out = Path(args.out)
+    files, work = out / "official", out / "work"
+    files.mkdir(parents=True, exist_ok=True)
+    work.mkdir(parents=True, exist_ok=True)
+    log = out / "log.txt"
+    log.write_text("")
+    from baku.suites import get_suite
+
+    suite = get_suite("libero")
+    tasks = suite.resolve_tasks(args.tasks)
+    before = load_info()
+    timings: dict = {"record": []}
+    for t in tasks:
+        r = record_official(files / f"{t}_demo.hdf5", t, args.demos, args.demo_steps)
+        timings["record"].append(r)
+        print(f"recorded {t}: {r['env_steps']} env steps in {r['seconds']:.0f} s", flush=True)
+    data = work / "data"
+    timings["import_s"] = run(BAKU + ["import", "libero", str(files), "--out", str(data)], log)
+    run_dir = work / "run"
+    train_cmd = BAKU + ["train", "libero", f"data.path={data}", f"train.out_dir={run_dir.parent}",
+                        f"train.run_name={run_dir.name}", f"train.steps={args.steps}", "train.progress=false",
+                        f"train.batch_size={args.batch}", "train.eval_every=0", f"train.threads={args.threads}"]
+    timings["train_s"] = run(train_cmd, log)
+    ev = work / "eval"
+    eval_cmd = BAKU + ["eval", str(run_dir), "--episodes", str(args.episodes), "--horizon", str(args.horizon),
+                       "--workers", str(args.workers), "--out", str(ev), "--json", "--no-progress"]
+    timings["eval_s"] = run(eval_cmd, log)
+    res = json.loads((ev / "results.json").read_text())
+    after = load_info()
+    steps_s = res["timing"]["steps_per_s"]
+    report = {
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "machine": machine_info(), "load": quiet_label(before, after, own_threads=args.threads),
+        "settings": vars(args), "tasks": tasks, "timings": timings,
+        "eval": {"success": res["mean"], "timing": res["timing"]},
+        "cost": {"eval_env_steps_per_s": steps_s,
+                 "minutes_per_task_50_episodes_at_horizon": {
+                     s: 50 * h / steps_s / 60 if steps_s else None for s, h in
+                     (("libero_90", 400), ("libero_10", 520))}},
+    }
+    (out / "smoke.json").write_text(json.dumps(report, indent=1, default=str))
+    rec_steps = sum(r["env_steps"] for r in timings["record"])
+    rec_s = sum(r["seconds"] for r in timings["record"])
+    lines = [f"LIBERO CPU smoke ({report['machine']['cpu']}, {report['load']['label']})", "",
+             "| stage | what | time |", "|---|---|---|",
+             f"| record | {len(tasks)} tasks x {args.demos} demos x {args.demo_steps} steps, 2 cameras 128 px "
+             f"({rec_steps / rec_s:.1f} env steps/s) | {rec_s:.0f} s |",
+             f"| import | `baku import libero` (shift alignment) | {timings['import_s']:.0f} s |",
+             f"| train | preset libero, {args.steps} steps x batch {args.batch}, {args.threads} threads | "
+             f"{timings['train_s']:.0f} s |",
+             f"| eval | {len(tasks)} tasks x {args.episodes} episodes x {args.horizon} steps, {args.workers} "
+             f"workers ({steps_s:.2f} env steps/s) | {timings['eval_s']:.0f} s |", "",
+             f"success {res['mean']['rate']:.2f} (random-motion demos: 0 expected); a full LIBERO-90 task "
+             f"(50 episodes x 400 steps) at this rate: "
+             f"{report['cost']['minutes_per_task_50_episodes_at_horizon']['libero_90']:.0f} min"]
+    (out / "smoke.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def paper(args) -> None:
+    """The paper's LIBERO protocol as commands (import, 600k x 64 training, sharded 50-episode evaluation)."""
+    data = Path(args.work) / f"data-{args.suite}"
+    run_dir = Path(args.work) / f"run-{args.suite}"
+    cmds = [BAKU + ["import", "libero", args.data, "--out", str(data)],
+            BAKU + ["train", "libero", f"data.path={data}", f"train.out_dir={run_dir.parent}",
+                    f"train.run_name={run_dir.name}", "train.steps=600000",
+                    "train.batch_size=64"]]
+    shards = [BAKU + ["eval", str(run_dir), "--tasks", args.suite, "--episodes", str(args.episodes), "--shard",
+                      f"{k}/{args.shards}", "--out", f"{run_dir}/eval-shard-{k}"] for k in range(args.shards)]
+    merge = BAKU + ["eval", "merge", *[f"{run_dir}/eval-shard-{k}" for k in range(args.shards)], "--out",
+                    f"{run_dir}/eval"]
+    plan = cmds + shards + [merge]
+    for c in plan:
+        print(" ".join(shlex.quote(x) for x in c))
+    if args.dry_run:
+        return
+    for c in plan:
+        subprocess.run(c, check=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("smoke", help="the whole path on this machine, a few minutes")
+    s.add_argument("--out", default="benchmarks/results/libero-smoke")
+    s.add_argument("--tasks", default="libero_10:0,libero_90:0")
+    s.add_argument("--demos", type=int, default=3)
+    s.add_argument("--demo-steps", type=int, default=60)
+    s.add_argument("--steps", type=int, default=200)
+    s.add_argument("--batch", type=int, default=16)
+    s.add_argument("--threads", type=int, default=2)
+    s.add_argument("--episodes", type=int, default=2)
+    s.add_argument("--horizon", type=int, default=40)
+    s.add_argument("--workers", type=int, default=2)
+    p = sub.add_parser("paper", help="the paper's protocol (a GPU job)")
+    p.add_argument("--data", required=True, help="folder of official <task>_demo.hdf5 files")
+    p.add_argument("--suite", default="libero_90", choices=["libero_90", "libero_10", "libero_spatial",
+                                                            "libero_object", "libero_goal"])
+    p.add_argument("--episodes", type=int, default=50, help="per task: 50 = the standard protocol (one per init "
+                                                            "state); 10 = the paper's count")
+    p.add_argument("--shards", type=int, default=1)
+    p.add_argument("--work", default="runs/libero")
+    p.add_argument("--dry-run", action="store_true", help="print the commands only")
+    args = ap.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    smoke(args) if args.cmd == "smoke" else paper(args)
+
+
+if __name__ == "__main__":
+    main()
