@@ -153,7 +153,7 @@ def test_architecture_mismatch_is_an_error_unless_not_strict(source, new_data):
         train(_cfg(new_data, f"train.init_from={run}/nowhere", f"train.out_dir={run.parent}"))
 
 
-def test_the_run_records_its_source_and_resume_does_not_reload(source, new_data, tmp_path):
+def test_the_run_records_its_source_and_resume_does_not_reload(source, new_data, tmp_path, capsys):
     run, _ = source
     src_copy = shutil.copytree(run, tmp_path / "pretrained")  # removed before the resume
     ck_file = resolve(src_copy) / MODEL_FILE
@@ -166,6 +166,8 @@ def test_the_run_records_its_source_and_resume_does_not_reload(source, new_data,
     assert "encoders.0.stem.0.weight" in rec["loaded"] and "head.net.4.weight" in rec["reinitialized"]
     assert json.loads((straight / "init_from.json").read_text()) == rec
     assert json.loads((straight / "config.json").read_text())["train"]["init_from"] == str(src_copy)
+    assert cli(["info", str(straight)]) == 0
+    assert f"initialized from {rec['source']} (step 3" in capsys.readouterr().out
 
     paused = train(_cfg(new_data, *over, "train.run_name=paused"), max_steps=2)
     shutil.rmtree(src_copy)  # a resume that tried to load init_from again would fail here

@@ -68,6 +68,9 @@ def run(args) -> int:
     counts = param_counts(pol.model)
     print("  parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items() if v))
     print(f"  dataset {meta.get('dataset', {}).get('path')}")
+    if src := meta.get("init_from"):  # a fine-tune run (train.init_from); --json has the key lists
+        print(f"  initialized from {src['source']} (step {src['step']}, sha256 {src['sha256'][:16]}): "
+              f"{len(src['loaded'])} tensors loaded, {len(src['reinitialized'])} re-initialized")
     print("stats")
     print("\n".join(_fmt_stats(meta["stats"])))
     return 0
