@@ -137,7 +137,12 @@ def bar_chart(results: dict, path: str | os.PathLike) -> str:
 
     tasks, rule = list(results["tasks"]), results.get("success_rule", "any")
     rules = [x for x in ("any", "last") if x in (results.get("by_rule") or {})] or [rule]
-    fig, ax = plt.subplots(figsize=(max(4.0, (0.3 + 0.12 * len(rules)) * len(tasks) + 1.5), 4.2))
+    labels = [t.removesuffix("-v3") for t in tasks]
+    # Full names (LIBERO's run to 90 characters and no abbreviation keeps them apart): the figure grows
+    # to hold the rotated labels.
+    longest = max(map(len, labels), default=0)
+    fig, ax = plt.subplots(figsize=(max(4.0, (0.3 + 0.12 * len(rules)) * len(tasks) + 1.5) + 0.035 * longest,
+                                    3.0 + max(1.2, 0.055 * longest)))
     x = np.arange(len(tasks))
     width = 0.8 / len(rules)
     for i, (name, color) in enumerate(zip(rules, ("#9ECAE9", "#4C78A8") if len(rules) > 1 else ("#4C78A8",))):
@@ -150,7 +155,7 @@ def bar_chart(results: dict, path: str | os.PathLike) -> str:
     mean = results["mean"]
     ax.axhline(mean["rate"], color="#E45756", linestyle="--",
                label=f"mean ({rule}) {mean['rate']:.2f} [{mean['ci95'][0]:.2f}, {mean['ci95'][1]:.2f}]")
-    ax.set_xticks(x, [t.removesuffix("-v3") for t in tasks], rotation=60, ha="right", fontsize=8)
+    ax.set_xticks(x, labels, rotation=60, ha="right", fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95% Wilson CI)")
     ax.set_title(f"{results['suite']}: {results['episodes_per_task']} episodes/task, step {results.get('step')}")
