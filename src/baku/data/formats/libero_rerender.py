@@ -4,7 +4,8 @@ LIBERO simulator (the way BAKU's generate_libero.py builds its data), at any ima
 Why it exists: LIBERO's files store ``obs/*[t]`` after ``actions[t]`` (see robomimic_hdf5.py), so the
 default ``--align shift`` pairs ``actions[t]`` with ``obs[t-1]`` and drops the first step. Re-rendering
 gives the exact pre-action frame for every step (no step lost, any resolution) but costs a simulator
-frame per step: ~0.4 CPU-s for the two cameras on our 2-core machine, ~75 CPU-hours for LIBERO-90.
+frame per step: 0.14 CPU-s for the two 128 px cameras measured on our 2-core machine (plus ~5 s to
+build each task's env), ~26 CPU-hours for LIBERO-90's ~660k frames.
 
 The simulator comes from the LIBERO suite (``baku.suites.libero``), imported only here and only when
 this alignment is asked for: ``get_suite("libero").make_env(task, image_size=N)`` returns an env whose
