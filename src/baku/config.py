@@ -65,6 +65,9 @@ class DataConfig:
 
 @dataclass
 class ModelConfig:
+    arch: Literal["baku", "rt1", "mtact"] = "baku"
+    """Policy architecture: BAKU, or the paper's baselines RT-1 / MT-ACT (``baku.models.rt1`` /
+    ``baku.models.mtact``; presets ``rt1-<suite>`` and ``mtact-<suite>`` set their settings; docs/baselines.md)."""
     image_size: int = 84
     """Expected square image size (paper: 84 Meta-World, 128 LIBERO/xArm); 0 = the dataset's, whatever it is
     (>= 16; the encoder ends in a spatial softmax, so one set of weights takes any size), resolved when
@@ -156,6 +159,24 @@ class ModelConfig:
     """Diffusion head: denoiser dropout."""
     diffusion_clip: float = 1.0
     """Diffusion head: clip the denoised sample to [-clip, clip] (actions are normalized to [-1, 1])."""
+    # --- baselines (model.arch=rt1|mtact; docs/baselines.md) ------------------------------------
+    rt1_bins: int = 256
+    """RT-1: uniform bins per action dimension, between the training actions' min and max."""
+    rt1_tokens: int = 8
+    """RT-1: TokenLearner tokens per camera view."""
+    rt1_decode: Literal["argmax", "expected"] = "argmax"
+    """RT-1: decode the most likely bin (the authors) or the probability-weighted mean of the bin values."""
+    mtact_dec_layers: int = 1
+    """MT-ACT: transformer decoder layers (model.n_layer sets the encoder's and the CVAE encoder's)."""
+    mtact_ffn: int = 3200
+    """MT-ACT: feed-forward width of every transformer layer."""
+    mtact_latent: int = 32
+    """MT-ACT: CVAE latent width (z = 0 at inference)."""
+    mtact_kl_weight: float = 10.0
+    """MT-ACT: weight of the KL term beside the L1 chunk loss."""
+    mtact_backbone_lr: float = 1e-4
+    """MT-ACT: learning rate of the ResNet-18 backbone (every other parameter takes train.lr; the authors'
+    lr_backbone=1e-4, lr=1e-5)."""
 
 
 @dataclass
@@ -286,6 +307,27 @@ PRESETS: dict[str, typing.Callable[[], Config]] = {
 }
 
 
+# The baselines' settings as the authors ran them (paper appendix; reference section 5): one override set,
+# used by the presets rt1-<suite> / mtact-<suite> and by ``baku compare``.
+ARCH_OVERRIDES: dict[str, list[str]] = {
+    "baku": [],
+    "rt1": ["model.arch=rt1", "data.chunk=1", "data.history=6", "model.hidden_dim=512"],
+    "mtact": ["model.arch=mtact", "data.history=1", "model.hidden_dim=512", "model.n_layer=4", "model.n_head=8",
+              "train.lr=1e-5"],
+}
+
+
+def _arch_preset(suite: str, arch: str) -> Config:
+    cfg = apply_overrides(PRESETS[suite](), ARCH_OVERRIDES[arch])
+    cfg.preset = f"{arch}-{suite}"
+    return cfg
+
+
+for _suite in ("metaworld", "libero", "dmc", "xarm"):
+    for _arch in ("rt1", "mtact"):
+        PRESETS[f"{_arch}-{_suite}"] = lambda s=_suite, a=_arch: _arch_preset(s, a)
+
+
 # The paper's model-size rows (4.4M / 10M / 31M / 114M) come from the trunk width, which the authors'
 # code also uses as the head's hidden width. Built counts are in README (tests/test_model.py).
 MODEL_SIZES = {"4.4M": 128, "10M": 256, "31M": 512, "114M": 1024}
@@ -401,9 +443,35 @@ def validate(cfg: Config) -> None:
         (0 <= cfg.model.dropout < 1, "model.dropout must be in [0, 1)"),
         (cfg.policy.ensemble_m >= 0, "policy.ensemble_m must be >= 0"),
     ]
-    for ok, msg in checks:
+    for ok, msg in checks + _arch_checks(cfg):
         if not ok:
             raise ConfigError(msg)
+
+
+def _arch_checks(cfg: Config) -> list[tuple[bool, str]]:
+    """Settings a baseline does not support: an error naming the option (docs/baselines.md)."""
+    m, d, a = cfg.model, cfg.data, cfg.model.arch
+    if a == "baku":
+        return []
+    own = f"model.arch={a}"
+    return [
+        (a != "rt1" or d.chunk == 1, f"data.chunk={d.chunk}: {own} predicts one action per step (no action "
+                                     f"chunking); set data.chunk=1 (the rt1-<suite> presets do)"),
+        (a != "mtact" or d.history == 1, f"data.history={d.history}: {own} has no observation history; set "
+                                         f"data.history=1 (the mtact-<suite> presets do)"),
+        (m.prompt == "text", f"model.prompt={m.prompt}: goal-image prompts are not implemented for {own}; "
+                             f"use model.prompt=text"),
+        (m.head == "mlp", f"model.head={m.head}: {own} has its own action head (RT-1: binned actions, MT-ACT: "
+                          f"the CVAE decoder); model.head applies to model.arch=baku"),
+        (m.trunk == "gpt" and m.tokens == "separate" and not m.separate_encoders,
+         f"model.trunk / model.tokens / model.separate_encoders are BAKU options; {own} takes the defaults "
+         f"(gpt, separate, false)"),
+        (m.rt1_bins >= 2 and m.rt1_tokens >= 1, "model.rt1_bins must be >= 2 and model.rt1_tokens >= 1"),
+        (m.mtact_latent >= 1 and m.mtact_ffn >= 1 and m.mtact_dec_layers >= 1,
+         "model.mtact_latent, model.mtact_ffn and model.mtact_dec_layers must be >= 1"),
+        (m.mtact_kl_weight >= 0 and m.mtact_backbone_lr > 0, "model.mtact_kl_weight must be >= 0 and "
+                                                            "model.mtact_backbone_lr > 0"),
+    ]
 
 
 def to_dict(cfg: Config) -> dict:
