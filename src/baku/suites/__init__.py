@@ -1,6 +1,6 @@
 """Simulated suites (task lists, instructions, cameras, success rules, environments).
 
-``get_suite("metaworld")`` / ``get_suite("libero")`` imports the suite module on first use, so importing
+``get_suite("metaworld")`` / ``get_suite("libero")`` / ``get_suite("dmc")`` imports the suite module on first use, so importing
 ``baku.suites`` never needs a simulator.
 """
 
@@ -12,7 +12,7 @@ from baku.suites.base import (DEMO_SEEDS, EVAL_SEEDS, Suite, SuiteEnv, SuiteErro
                               eval_seed)
 from baku.suites import base as _base
 
-_MODULES = {"metaworld": "baku.suites.metaworld", "libero": "baku.suites.libero"}
+_MODULES = {"metaworld": "baku.suites.metaworld", "libero": "baku.suites.libero", "dmc": "baku.suites.dmc"}
 
 
 def get_suite(name: str) -> Suite:
