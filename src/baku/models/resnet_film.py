@@ -58,7 +58,7 @@ class FiLMResNet(nn.Module):
 
     widths = (64, 64, 128, 128)
 
-    def __init__(self, cond_dim: int = 512, out_dim: int = 512, film: bool = True):
+    def __init__(self, cond_dim: int = 512, out_dim: int = 512, film: bool = True, pool: bool = True):
         super().__init__()
         # Applied as conv, then norm_pool_relu (GN -> max-pool -> ReLU, see baku.models.fused_layers);
         # a Sequential only to keep the reference's parameter names.
@@ -66,11 +66,16 @@ class FiLMResNet(nn.Module):
         self.blocks = nn.ModuleList([BasicBlock(64, 64), BasicBlock(64, 64), BasicBlock(64, 128, 2),
                                      BasicBlock(128, 128)])
         self.film = nn.ModuleList([nn.Linear(cond_dim, 2 * c) for c in self.widths]) if film else None
-        self.pool = SpatialSoftmax(128, 256)
-        self.proj = nn.Linear(512, out_dim)
+        # pool=False: the feature map is the output (RT-1's TokenLearner reads it), no unused head layers.
+        self.pool = SpatialSoftmax(128, 256) if pool else None
+        self.proj = nn.Linear(512, out_dim) if pool else None
         # PyTorch's default init here; BakuModel applies the reference's rules (baku.models.init).
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        return self.proj(self.pool(self.feature_map(x, cond)))
+
+    def feature_map(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        """[N, 3, H, W] -> the FiLM'd map after the last block, [N, 128, H/8, W/8]."""
         x = norm_pool_relu(self.stem[0](x), self.stem[1])
         for i, block in enumerate(self.blocks):
             film = None
@@ -78,4 +83,4 @@ class FiLMResNet(nn.Module):
                 beta, gamma = self.film[i](cond).chunk(2, dim=-1)  # [N, C] each; order as in the reference
                 film = (beta, gamma)
             x = block(x, film)
-        return self.proj(self.pool(x))
+        return x
