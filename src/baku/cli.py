@@ -9,7 +9,7 @@ import importlib
 import sys
 
 COMMANDS = ["train", "info", "act", "synth", "collect", "eval", "serve", "record", "ablate", "demo", "import_data",
-            "export_data"]
+            "export_data", "experts"]
 
 
 class UserError(Exception):
