@@ -120,12 +120,30 @@ def run_demo(dc: DemoConfig) -> dict:
     return summary
 
 
-def _precision(s: dict) -> str:
-    """The precision the run trained in, as its config.json records it."""
+def _run_config(s: dict) -> dict:
+    """The run's resolved config (its config.json): every sentence of the summary comes from it."""
     try:
-        return json.loads(Path(s["files"]["config"]).read_text())["train"]["precision"]
+        return json.loads(Path(s["files"]["config"]).read_text())
     except (OSError, KeyError, ValueError):
-        return "precision unknown"
+        return {}
+
+
+def _setting_lines(cfg: dict, results: dict) -> tuple[str, str, str]:
+    """(title, demonstrations line, training line) from the resolved config and the evaluation results."""
+    model, data, train = cfg.get("model", {}), cfg.get("data", {}), cfg.get("train", {})
+    obs = data.get("obs", "pixels")
+    size = results.get("image_size") or model.get("image_size")
+    seen = (f"{size}x{size} pixels, {results.get('render', '?')} render setting" if obs == "pixels" else
+            "state observations")
+    paper = (model.get("trunk") == "gpt" and model.get("head") == "mlp" and model.get("hidden_dim") == 256
+             and model.get("n_layer") == 8)
+    arch = (f"{model.get('trunk', '?')} trunk {model.get('n_layer', '?')}x{model.get('hidden_dim', '?')}, "
+            f"{model.get('head', '?')} head, chunk {data.get('chunk', '?')}" + (" (the paper's architecture)"
+                                                                               if paper else ""))
+    precision = train.get("precision", "precision unknown")
+    suite = {"metaworld": "Meta-World", "libero": "LIBERO"}.get(results.get("suite"), results.get("suite", "?"))
+    title = f"# baku demo: BAKU on {suite} from {'pixels' if obs == 'pixels' else 'state'}"
+    return title, seen, f"{arch}, {precision} (as the run resolved train.precision)"
 
 
 def _summary_md(s: dict, results: dict) -> str:
@@ -136,14 +154,14 @@ def _summary_md(s: dict, results: dict) -> str:
     rule = s.get("success_rule", "any")
     other = [f"rule `{k}` {v['rate']:.2f} ({v['ci95'][0]:.2f}-{v['ci95'][1]:.2f})"
              for k, v in (s.get("by_rule") or {}).items() if k != rule]
-    lines = ["# baku demo: BAKU on Meta-World from pixels", "",
+    title, seen, arch = _setting_lines(_run_config(s), results)
+    lines = [title, "",
              f"**Mean success {s['mean_success']:.2f}** (95% Wilson CI {lo:.2f}-{hi:.2f}) over "
              f"{len(s['tasks'])} tasks x {results['episodes_per_task']} episodes, success rule `{rule}` "
              f"({RULE_TEXT[rule]})" + (f"; from the same episodes, {', '.join(other)}" if other else "") + ".", "",
              f"- demonstrations: {s['demos_per_task']} per task from Meta-World's scripted experts "
-             f"(the paper: 35 from RL experts), 84x84 pixels, fast render setting",
-             f"- training: {s['train_steps']} steps at batch {s['batch_size']} (the paper: 600k), the paper's "
-             f"architecture, {_precision(s)} (as the run resolved train.precision)",
+             f"(the paper: 35 from RL experts), {seen}",
+             f"- training: {s['train_steps']} steps at batch {s['batch_size']} (the paper: 600k), {arch}",
              f"- wall time: {s['wall_s'] / 60:.1f} min (collect {t.get('collect demonstrations', 0):.0f} s, train "
              f"{t.get('train', 0):.0f} s, evaluate {t.get('evaluate', 0):.0f} s)", "",
              "Files: `results.md` (table), `success.png` (per-task chart), `training_curve.png`, `config.json` "

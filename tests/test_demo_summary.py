@@ -1,0 +1,39 @@
+"""The demo's summary.md says what ran: every setting comes from the run's resolved config and results."""
+
+from __future__ import annotations
+
+import json
+
+from baku.config import apply_overrides, preset, to_dict
+from baku.demo import _summary_md
+
+
+def _summary(tmp_path, overrides: list[str], image_size: int, render: str) -> str:
+    cfg = apply_overrides(preset("metaworld"), overrides)
+    (tmp_path / "config.json").write_text(json.dumps(to_dict(cfg)))
+    (tmp_path / "results.md").write_text("| task | rate |\n")
+    s = {"mean_ci95": [0.5, 0.9], "timings_s": {"train": 60.0}, "success_rule": "any", "by_rule": {},
+         "mean_success": 0.7, "tasks": ["reach-v3"], "demos_per_task": 7, "train_steps": 123, "batch_size": 16,
+         "wall_s": 120.0, "files": {"config": str(tmp_path / "config.json"), "markdown": str(tmp_path / "results.md")}}
+    results = {"episodes_per_task": 10, "suite": "metaworld", "image_size": image_size, "render": render}
+    return _summary_md(s, results)
+
+
+def test_fp32_run_with_another_head_and_size_says_so(tmp_path):
+    text = _summary(tmp_path, ["train.precision=fp32", "model.head=gmm", "model.image_size=64"], 64, "default")
+    assert "fp32" in text and "bf16" not in text
+    assert "64x64 pixels, default render setting" in text and "84x84" not in text
+    assert "gmm head" in text and "the paper's architecture" not in text
+    assert "123 steps at batch 16" in text and "7 per task" in text
+
+
+def test_paper_config_in_bf16(tmp_path):
+    text = _summary(tmp_path, ["train.precision=bf16"], 84, "fast")
+    assert "bf16" in text and "fp32" not in text
+    assert "84x84 pixels, fast render setting" in text and "(the paper's architecture)" in text
+    assert text.startswith("# baku demo: BAKU on Meta-World from pixels")
+
+
+def test_state_run_is_not_called_pixels(tmp_path):
+    text = _summary(tmp_path, ["data.obs=state", "train.precision=fp32"], 0, "fast")
+    assert "state observations" in text and "pixels" not in text.split("\n")[0]
