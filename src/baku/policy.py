@@ -23,6 +23,7 @@ import torch
 from baku.config import from_dict
 from baku.ensemble import ChunkExecutor, TemporalEnsembler
 from baku.models.baku import BakuModel, ModelSpec
+from baku.models.arch import make_model
 from baku.train.checkpoint import load_weights, read_meta
 
 
@@ -53,7 +54,7 @@ class Policy:
     def from_checkpoint(cls, path, device: str = "cpu", **kw) -> "Policy":
         meta = read_meta(path)
         cfg = from_dict(meta["config"])
-        model = BakuModel(cfg, ModelSpec(**meta["spec"]), meta["stats"])
+        model = make_model(cfg, ModelSpec(**meta["spec"]), meta["stats"])  # model.arch: BAKU, RT-1 or MT-ACT
         missing, unexpected = model.load_state_dict(load_weights(path), strict=False)
         if missing or unexpected:
             raise ValueError(f"checkpoint {meta['path']} does not fit this baku version: missing {missing[:5]}, "

@@ -21,6 +21,7 @@ from einops import rearrange
 from baku.config import Config
 from baku.models.heads import HEADS
 from baku.models.init import init_weights
+from baku.models.inputs import lowdim_and_lang, setup_inputs
 from baku.models.mlp import mlp
 from baku.models.normalizer import Normalizer
 from baku.models.resnet_film import FiLMResNet
@@ -57,14 +58,7 @@ class BakuModel(nn.Module):
         self.goal = m.prompt != "text"
         # As the reference: goal images are prompted after the instruction token, and FiLM'd by it,
         # unless model.language=false (its use_language=false), which runs on goal images alone.
-        self.use_lang = m.language
-        self.use_state = d.obs == "state"
-        self.cameras = [] if self.use_state else list(spec.cameras)
-        self.use_proprio = (not self.use_state) and d.use_proprio and spec.proprio_dim > 0
-        if not self.use_state and not self.cameras:
-            raise ValueError("data.obs=pixels but the dataset has no cameras; use data.obs=state")
-        if self.use_state and spec.state_dim == 0:
-            raise ValueError("data.obs=state but the dataset has no 'state' key")
+        setup_inputs(self, cfg, spec)  # use_lang, use_state, cameras, use_proprio (baku.models.inputs)
         if self.goal and not self.cameras:
             raise ValueError(f"model.prompt={m.prompt} needs camera images (goal images)")
         R = m.repr_dim
@@ -155,14 +149,7 @@ class BakuModel(nn.Module):
         return out[:, self.tokens_per_step - 1::self.tokens_per_step]  # the ACT positions, [B, T, hidden]
 
     def _inputs(self, batch: dict[str, torch.Tensor]):
-        lowdim = None
-        if self.use_state:
-            lowdim = self.normalizer.normalize("state", batch["state"])
-        elif self.use_proprio:
-            lowdim = self.normalizer.normalize("proprio", batch["proprio"])
-        lang = batch.get("lang")
-        if lang is None and self.use_lang:
-            lang = self.instr_emb[batch["instruction"]]
+        lowdim, lang = lowdim_and_lang(self, batch)
         return batch.get("images") if self.cameras else None, lowdim, lang, batch.get("goal_images")
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

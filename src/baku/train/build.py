@@ -11,12 +11,13 @@ from baku.data.checks import check_store
 from baku.data.sampler import WindowSampler, split_episodes
 from baku.data.store import DatasetError, EpisodeStore
 from baku.models.baku import BakuModel, ModelSpec
+from baku.models.arch import make_model
 
 
 @dataclass
 class Built:
     store: EpisodeStore
-    model: BakuModel
+    model: BakuModel  # or a baseline (model.arch=rt1|mtact): the same interface, baku.models.baseline
     train_sampler: WindowSampler
     val_sampler: WindowSampler | None
     meta: dict  # config / spec / stats, stored in every checkpoint
@@ -102,7 +103,7 @@ def build(cfg: Config, embed_text: bool = True) -> Built:
                      image_size=cfg.model.image_size if d.obs == "pixels" else 0,
                      instructions=store.instructions, action_meaning=list(info.get("action_meaning", [])),
                      fps=float(info.get("fps", 0) or 0))
-    model = BakuModel(cfg, spec, store.stats)
+    model = make_model(cfg, spec, store.stats)  # model.arch picks BAKU, RT-1 or MT-ACT (baku.models.arch)
     if embed_text and cfg.model.language:
         import torch
 

@@ -41,7 +41,7 @@ from baku.kernels.cache import sha256 as file_sha256  # streamed, 1 MiB blocks
 from baku.train import checkpoint as ckpt
 
 # Config keys whose difference makes the source's weights meaningless for this model.
-ARCH_KEYS = ("model.repr_dim", "model.hidden_dim", "model.trunk", "model.n_layer", "model.n_head",
+ARCH_KEYS = ("model.arch", "model.repr_dim", "model.hidden_dim", "model.trunk", "model.n_layer", "model.n_head",
              "model.tokens", "model.film", "model.separate_encoders", "model.language", "data.obs")
 DATA_PREFIXES = ("normalizer.", "instr_emb")  # statistics and instruction embeddings: this run's data
 LAYOUT_KEYS = ("trunk.wpe.weight", "trunk.net.0.weight", "merge.weight")  # sized by the token sequence

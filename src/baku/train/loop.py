@@ -23,6 +23,7 @@ import torch.distributed as dist
 
 from baku import kernels
 from baku.config import Config, ConfigError, dumps, from_dict  # noqa: F401
+from baku.models.arch import check_arch
 from baku.train import checkpoint as ckpt
 from baku.train import init_from, rng
 from baku.train.build import build, fingerprint
@@ -119,6 +120,8 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
         run_dir = Path(resume)
         if not (run_dir / "config.json").exists():
             raise ckpt.CheckpointError(f"{run_dir}: not a run directory (no config.json)")
+        if (run_dir / "checkpoints" / "latest").exists():  # before config.json is rewritten
+            check_arch(ckpt.read_meta(run_dir)["config"], cfg.model.arch, str(run_dir))
     else:
         name = cfg.train.run_name or f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
         run_dir = Path(cfg.train.out_dir) / name
@@ -143,8 +146,8 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     # Pre-train -> fine-tune: after the model and the new data's statistics, before pre-fit and optimizer.
     resuming = resume is not None and (run_dir / "checkpoints" / "latest").exists()
     init_from.apply(model, cfg, built.meta, run_dir, resuming, rank)
-    head = model.head
-    if head.needs_fit():
+    head = getattr(model, "head", None)  # MT-ACT has no separate head
+    if head is not None and head.needs_fit():
         from baku.train.prefit import prefit_head
 
         chunks, masks = _fit_chunks(built, model)
@@ -152,7 +155,8 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
             prefit_head(head, chunks, masks, Path(t.out_dir) / ".cache" / "prefit",
                         fingerprint(built.store, built.train_sampler.episodes.tolist()),
                         log=print if rank == 0 else (lambda *a, **k: None))
-    opt = make_optimizer(model.parameters(), cfg)
+    # A model with its own learning rates per group (MT-ACT's backbone) gives them; else one group.
+    opt = make_optimizer(model.param_groups() if hasattr(model, "param_groups") else model.parameters(), cfg)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg))
     start = 0
     ema = EMA(model, t.ema) if t.ema > 0 else None
