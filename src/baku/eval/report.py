@@ -55,25 +55,33 @@ def collate(head: dict, s: dict, results: dict[str, list[dict]], timing: dict) -
     ``baku.eval.shard.merge_parts``, so a merged report is computed exactly as an unsharded one. Tasks
     without rows (a shard that holds none of their episodes) are left out."""
     from baku.eval.outcome import rule_summaries
-    from baku.eval.stats import summarize
+    from baku.eval.stats import summarize, summarize_returns
 
+    by_return = s.get("metric") == "return"  # DMC: normalized return, no success rules
+    scale = float(s.get("return_scale") or 1.0)
     per_task = {}
     for t in s["tasks"]:
         rows = sorted(results.get(t, []), key=lambda r: r["episode"])
         if not rows:
             continue
-        per_task[t] = {**summarize([r["success"] for r in rows]), "instruction": s["instructions"][t],
+        score = summarize_returns([r["return"] for r in rows], scale) if by_return else \
+            summarize([r["success"] for r in rows])
+        per_task[t] = {**score, "instruction": s["instructions"][t],
                        "horizon": s["horizons"][t], "mean_length": float(np.mean([r["length"] for r in rows])),
-                       "by_rule": rule_summaries(rows, s["success"], summarize), "episodes_detail": rows}
+                       "by_rule": None if by_return else rule_summaries(rows, s["success"], summarize),
+                       "episodes_detail": rows}
     every_row = [r for t in per_task for r in per_task[t]["episodes_detail"]]
     everything = [r["success"] for r in every_row]
+    mean = summarize_returns([r["return"] for r in every_row], scale) if by_return else summarize(everything)
     return {
+        "metric": "normalized_return" if by_return else "success",
         "checkpoint": head.get("checkpoint"), "step": head.get("step"), "suite": s["suite"],
         "weights_sha256": head.get("weights_sha256"),
-        "success_rule": s["success"], "by_rule": rule_summaries(every_row, s["success"], summarize),
+        "success_rule": s["success"],
+        "by_rule": None if by_return else rule_summaries(every_row, s["success"], summarize),
         "episodes_per_task": s["episodes"], "render": s["render"], "image_size": s["image_size"],
         "seeds": f"eval seeds 1e9 + {s['seed_offset']} + k, k < {s['episodes']}",
-        "ensemble": head.get("ensemble", s["ensemble"]), "tasks": per_task, "mean": summarize(everything),
+        "ensemble": head.get("ensemble", s["ensemble"]), "tasks": per_task, "mean": mean,
         "settings": s, "timing": timing,
     }
 
@@ -89,9 +97,37 @@ def _cell(r: dict, bold: bool = False) -> str:
     return f"{b}{r['successes']}/{r['episodes']} ({_pct(r['rate'])}){b} [{_pct(lo)}-{_pct(hi)}]"
 
 
+def markdown_returns(results: dict) -> str:
+    """results.md of a return-scored suite (DMC): normalized return per task with its t interval."""
+    scale = float((results.get("settings") or {}).get("return_scale") or 1000.0)
+    lines = [f"# Evaluation: {results['suite']}, checkpoint step {results.get('step')}", "",
+             f"- checkpoint: `{results.get('checkpoint')}`",
+             f"- {results['episodes_per_task']} episodes per task, {results['seeds']}",
+             f"- score: normalized return = episode return / {scale:g} (no success in this suite); 95% Student-t "
+             "interval of the mean over episodes", f"- ensembling `{results.get('ensemble')}`", "",
+             "| task | instruction | normalized return (95% t CI) | mean return | episodes | horizon |",
+             "|---|---|---|---|---|---|"]
+
+    def cell(r, b=""):
+        return f"{b}{r['rate']:.3f}{b} [{r['ci95'][0]:.3f}-{r['ci95'][1]:.3f}]"
+
+    for t, r in results["tasks"].items():
+        lines.append(f"| {t} | {r['instruction']} | {cell(r)} | {r['mean_return']:.0f} | {r['episodes']} | "
+                     f"{r['horizon']} |")
+    m = results["mean"]
+    lines.append(f"| **mean** | | {cell(m, '**')} | {m['mean_return']:.0f} | {m['episodes']} | |")
+    tm = results.get("timing", {})
+    if tm.get("wall_s"):
+        lines += ["", f"Evaluation took {tm['wall_s']:.0f} s: {tm['env_steps']} policy steps "
+                      f"({tm['steps_per_s']:.0f} steps/s including inference)."]
+    return "\n".join(lines) + "\n"
+
+
 def markdown(results: dict) -> str:
     from baku.eval.outcome import RULE_TEXT
 
+    if results.get("metric") == "normalized_return":
+        return markdown_returns(results)
     m, rule = results["mean"], results["success_rule"]
     # Both rules' columns when the episodes ran to the horizon (rule `last`), else the deciding one.
     rules = list(results.get("by_rule") or {rule: m})
@@ -157,7 +193,8 @@ def bar_chart(results: dict, path: str | os.PathLike) -> str:
                label=f"mean ({rule}) {mean['rate']:.2f} [{mean['ci95'][0]:.2f}, {mean['ci95'][1]:.2f}]")
     ax.set_xticks(x, labels, rotation=60, ha="right", fontsize=8)
     ax.set_ylim(0, 1.05)
-    ax.set_ylabel("success rate (95% Wilson CI)")
+    ax.set_ylabel("normalized return (95% t CI)" if results.get("metric") == "normalized_return"
+                  else "success rate (95% Wilson CI)")
     ax.set_title(f"{results['suite']}: {results['episodes_per_task']} episodes/task, step {results.get('step')}")
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()

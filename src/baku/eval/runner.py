@@ -31,6 +31,10 @@ Protocol (documented in docs/evaluation.md; Meta-World specifics in docs/metawor
   other episodes share the batch (CPU kernels round differently at different batch sizes, by
   ~1e-7, enough to change a rollout now and then; sampling heads would draw other noise).
   Off, the policy is batched over a worker's envs (faster: ~3x less inference time at 10 envs).
+- **Return-scored suites** (``suite.metric == "return"``, DMC): no success flag; every episode runs
+  its horizon, its return (the sum of ``info["reward"]``) is recorded per episode and the report
+  gives the normalized return (return / ``suite.return_scale``, 1000 for DMC) per task with a 95%
+  Student-t interval, and the suite mean (``baku.eval.stats.summarize_returns``).
 - **Goal images** (``model.prompt=goal|intermediate_goal``): at each episode start a
   ``baku.goals.GoalProvider`` chooses one held-out demonstration of the task, drawn with the
   episode's evaluation seed (reproducible); every policy call gets each env's goal frame for
@@ -167,7 +171,9 @@ def plan(policy, cfg: EvalConfig) -> dict[str, Any]:
     horizons = {t: cfg.horizon or suite.task(t).horizon for t in tasks}
     return {"suite": suite_name, "suite_obj": suite, "tasks": tasks, "horizons": horizons, "episodes": episodes,
             "render": info.get("render", "fast"), "image_size": image_size, "camera": info.get("camera_override"),
-            "instructions": {t: suite.task(t).instruction for t in tasks}}
+            "instructions": {t: suite.task(t).instruction for t in tasks},
+            # DMC has no success: its episodes are scored by return / return_scale (baku.eval.stats)
+            "metric": getattr(suite, "metric", "success"), "return_scale": float(getattr(suite, "return_scale", 1.0))}
 
 
 def _check_cameras(policy, suite, suite_name: str, tasks: list[str], cams: list[str], image_size: int) -> None:
@@ -278,7 +284,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                 slot_job.pop(slot, None)
                 return None
             task, k, seed = queue.pop()
-            slot_job[slot] = {"task": task, "k": k, "seed": seed, "t": 0,
+            slot_job[slot] = {"task": task, "k": k, "seed": seed, "t": 0, "return": 0.0,
                               "outcome": EpisodeOutcome(cfg.success, p["horizons"][task]),
                               "video": videos is not None and k < cfg.videos, "frames": []}
             if goals is not None:  # the episode's demonstration, drawn from its evaluation seed
@@ -295,8 +301,10 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                 return
             shown[0] = now
             done = sum(len(v) for v in results.values())
-            wins = sum(r["success"] for v in results.values() for r in v)
-            bar.set_postfix(success=f"{wins / done:.2f}" if done else "-", steps_s=f"{env_steps / (now - t0):.0f}")
+            key, scale = ("return", p["return_scale"]) if p["metric"] == "return" else ("success", 1.0)
+            wins = sum(r[key] for v in results.values() for r in v) / scale
+            bar.set_postfix(**{"success" if key == "success" else "norm_return": f"{wins / done:.2f}" if done else "-"},
+                            steps_s=f"{env_steps / (now - t0):.0f}")
 
         pending = []
         for w, slots in zip(workers, groups):
@@ -312,13 +320,14 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                 except WorkerError as e:
                     raise (SuiteError if e.user else RuntimeError)(str(e)) from None
                 cmds, act_slots, act_obs = [], [], []
-                for slot, obs, ok in replies:
+                for slot, obs, ok, reward in replies:
                     j = slot_job[slot]
                     if j["video"]:
                         j["frames"].append(next(iter(obs["images"].values())))
                     if j["t"] > 0:  # a step reply (a reset's ok is not a step's flag)
                         env_steps += 1
                         j["outcome"].record(ok)
+                        j["return"] += reward
                     if j["outcome"].done:
                         _finish(j, results, videos)
                         bar.update(1)
@@ -367,7 +376,8 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     settings = {"suite": p["suite"], "tasks": p["tasks"], "episodes": p["episodes"], "seed_offset": cfg.seed_offset,
                 "horizons": p["horizons"], "success": cfg.success, "ensemble": policy.mode, "render": p["render"],
                 "image_size": p["image_size"], "camera": p["camera"], "goal": goal,
-                "inference": "exact" if exact else "batched", "instructions": p["instructions"]}
+                "inference": "exact" if exact else "batched", "instructions": p["instructions"],
+                "metric": p["metric"], "return_scale": p["return_scale"]}
     head = {"checkpoint": policy.meta.get("path"), "step": policy.meta.get("step"), "suite": p["suite"],
             "weights_sha256": weights_hash(policy.meta.get("path")), "ensemble": policy.mode}
     out = collate(head, settings, results, timing)
@@ -398,7 +408,7 @@ def _row(batch: dict, i: int) -> dict:
 
 def _finish(j: dict, results: dict, videos) -> None:
     outcome = j["outcome"]
-    row = {"episode": j["k"], "seed": j["seed"], **outcome.row()}
+    row = {"episode": j["k"], "seed": j["seed"], **outcome.row(), "return": j["return"]}
     success = row["success"]
     if "goal_episode" in j:
         row["goal_episode"] = j["goal_episode"]

@@ -1,4 +1,4 @@
-"""Binomial confidence intervals for success rates.
+"""Binomial confidence intervals for success rates; t intervals for normalized returns (DMC).
 
 Wilson score interval: for ``k`` successes in ``n`` trials and ``z`` the normal quantile
 (1.959964 for 95%),
@@ -43,3 +43,39 @@ def summarize(successes: list[bool]) -> dict:
     k, n = int(sum(bool(s) for s in successes)), len(successes)
     lo, hi = wilson(k, n)
     return {"successes": k, "episodes": n, "rate": k / n if n else 0.0, "ci95": [lo, hi]}
+
+
+# Student t 0.975 quantiles for 1..30 degrees of freedom; above 30 the Cornish-Fisher expansion in 1/df
+# (error < 1e-4 there) continues them.
+_T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+         2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042]
+
+
+def t975(df: int) -> float:
+    """The 0.975 quantile of Student's t with ``df`` degrees of freedom."""
+    if df < 1:
+        raise ValueError(f"degrees of freedom must be >= 1, got {df}")
+    if df <= 30:
+        return _T975[df - 1]
+    z = Z95
+    return z + (z ** 3 + z) / (4 * df) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * df * df)
+
+
+def summarize_returns(returns: list[float], scale: float = 1000.0) -> dict:
+    """Normalized-return summary (suites without success, e.g. DMC: return / 1000).
+
+    ``rate`` is the mean normalized return (so reports, charts and means read it like a success rate);
+    ``ci95`` is the Student t interval of the mean over episodes (mean +- t975(n-1) s / sqrt(n)), clipped to
+    [0, 1]; with one episode it is the whole [0, 1]. ``successes`` is None: there is no success count.
+    """
+    x = [float(r) / scale for r in returns]
+    n = len(x)
+    mean = sum(x) / n if n else 0.0
+    if n >= 2:
+        sd = math.sqrt(sum((v - mean) ** 2 for v in x) / (n - 1))
+        half = t975(n - 1) * sd / math.sqrt(n)
+        lo, hi = max(0.0, mean - half), min(1.0, mean + half)
+    else:
+        lo, hi = 0.0, 1.0
+    return {"successes": None, "episodes": n, "rate": mean, "ci95": [lo, hi],
+            "mean_return": mean * scale, "interval": "student-t"}

@@ -6,7 +6,8 @@ With several workers the runner pipelines them (worker A renders while the polic
 for worker B's slots), which is where parallelism pays on a small machine.
 
 Commands (per slot): ``("reset", slot, task, seed)`` or ``("step", slot, action float32[A])``.
-Reply (per slot): ``(slot, obs, success)`` with ``obs`` one env's observation dict.
+Reply (per slot): ``(slot, obs, success, reward)`` with ``obs`` one env's observation dict (``reward``: the
+step's ``info["reward"]``, 0 for a reset; return-scored suites such as DMC sum it).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ class EnvHost:
         self.envs: dict[int, Any] = {}
         self.tasks: dict[int, str] = {}
 
-    def handle(self, commands: list[tuple]) -> list[tuple[int, dict, bool]]:
+    def handle(self, commands: list[tuple]) -> list[tuple[int, dict, bool, float]]:
         out = []
         for cmd in commands:
             kind, slot = cmd[0], cmd[1]
@@ -42,10 +43,10 @@ class EnvHost:
                     self.envs[slot] = self.suite.make_env(task, image_size=self.image_size, render=self.render,
                                                           camera=self.camera, images=self.images)
                     self.tasks[slot] = task
-                out.append((slot, self.envs[slot].reset(seed), False))
+                out.append((slot, self.envs[slot].reset(seed), False, 0.0))
             elif kind == "step":
-                obs, ok, _ = self.envs[slot].step(np.asarray(cmd[2], dtype=np.float32))
-                out.append((slot, obs, ok))
+                obs, ok, info = self.envs[slot].step(np.asarray(cmd[2], dtype=np.float32))
+                out.append((slot, obs, ok, float(info.get("reward", 0.0))))
             else:
                 raise ValueError(f"unknown worker command {kind!r}")
         return out
