@@ -61,6 +61,12 @@ class DataConfig:
     goal_jitter: int = 30
     """Intermediate goals in training: k + d steps ahead, d uniform in [-goal_jitter, goal_jitter), as the
     reference (30 LIBERO / Meta-World, 9 xArm); evaluation uses k exactly. 0 = always k."""
+    augment: Literal["none", "shift"] = "none"
+    """Training-time image augmentation (``baku.data.augment``): ``shift`` pads each image by
+    ``augment_pad`` pixels (edge) and crops back at a random offset, the same for a sample's whole
+    history (DrQ / Diffusion Policy). The paper uses none in simulation. Never applied at evaluation."""
+    augment_pad: int = 4
+    """Random-shift padding in pixels (DrQ: 4 at 84x84); 2 * pad must be below the image size."""
 
 
 @dataclass
@@ -424,6 +430,12 @@ def validate(cfg: Config) -> None:
         (cfg.data.chunk >= 1, "data.chunk must be >= 1"),
         (cfg.data.goal_k >= 0 and cfg.data.goal_jitter >= 0, "data.goal_k and data.goal_jitter must be >= 0"),
         (0 <= cfg.data.val_fraction < 1, "data.val_fraction must be in [0, 1)"),
+        (cfg.data.augment_pad >= 0, f"data.augment_pad={cfg.data.augment_pad} must be >= 0"),
+        (cfg.data.augment != "shift" or not cfg.model.image_size or 2 * cfg.data.augment_pad < cfg.model.image_size,
+         f"data.augment_pad={cfg.data.augment_pad} is too large for model.image_size={cfg.model.image_size} "
+         "(needs 2 * pad < size)"),
+        (cfg.train.warmup_steps <= cfg.train.steps, f"train.warmup_steps={cfg.train.warmup_steps} is longer than "
+         f"training (train.steps={cfg.train.steps})"),
         (all(e >= 0 for e in cfg.data.val_episodes), f"data.val_episodes: episode indices are >= 0, got "
                                                       f"{[e for e in cfg.data.val_episodes if e < 0][:1]}"),
         (not (cfg.data.val_episodes and cfg.data.val_fraction), "data.val_episodes and data.val_fraction: "

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from baku.data.augment import check as augment_check, draw_shifts, random_shift
 from baku.data.store import EpisodeStore
 
 
@@ -70,13 +71,15 @@ class WindowSampler:
 
     def __init__(self, store: EpisodeStore, episodes: list[int] | None = None, history: int = 1, chunk: int = 10,
                  balance: str = "task", seed: int = 0, cameras: list[str] | None = None, goal: str = "text",
-                 goal_k: int = 30, goal_jitter: int = 0):
+                 goal_k: int = 30, goal_jitter: int = 0, augment: str = "none", augment_pad: int = 4):
         if history < 1 or chunk < 1:
             raise ValueError(f"history and chunk must be >= 1, got history={history} chunk={chunk}")
         if balance not in ("task", "frame"):
             raise ValueError(f"balance must be 'task' or 'frame', got {balance!r}")
         if goal not in ("text", "goal", "intermediate_goal"):
             raise ValueError(f"goal must be text, goal or intermediate_goal, got {goal!r}")
+        augment_check(augment, augment_pad)
+        self.augment, self.augment_pad = augment, augment_pad
         self.store, self.h, self.q, self.balance, self.seed = store, history, chunk, balance, seed
         self.goal, self.goal_k, self.goal_jitter = goal, goal_k, goal_jitter
         self.episodes = np.array(sorted(episodes if episodes is not None else range(len(store))), dtype=np.int64)
@@ -118,8 +121,14 @@ class WindowSampler:
         jitter = self.draw_goal_jitter(len(eps), np.random.default_rng([self.seed, step, 2]))
         per = batch_size // world
         sl = slice(rank * per, (rank + 1) * per)
-        return self.fetch(eps[sl], anchors[sl], None if goal_eps is None else goal_eps[sl],
-                          None if jitter is None else jitter[sl])
+        out = self.fetch(eps[sl], anchors[sl], None if goal_eps is None else goal_eps[sl],
+                         None if jitter is None else jitter[sl])
+        if self.augment == "shift" and out.images is not None:
+            # drawn for the global batch, then sliced: the same shifts whatever the number of ranks
+            shifts = draw_shifts(np.random.default_rng([self.seed, step, 3]), batch_size, len(self.cameras),
+                                 self.augment_pad)
+            out.images = random_shift(out.images, shifts[sl], self.augment_pad)
+        return out
 
     def draw_goal_episodes(self, eps: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
         """For goal prompts: another demonstration of the same task (itself if it is the only one)."""

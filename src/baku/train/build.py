@@ -112,7 +112,8 @@ def build(cfg: Config, embed_text: bool = True) -> Built:
         model.instr_emb.copy_(torch.from_numpy(embed(store.instructions)))
     kw = dict(history=d.history, chunk=d.chunk, balance=d.balance, cameras=spec.cameras, goal=cfg.model.prompt,
               goal_k=d.goal_k, goal_jitter=d.goal_jitter)
-    train_s = WindowSampler(store, train_ids, seed=cfg.train.seed, **kw)
+    # augmentation in the training sampler only: validation, evaluation and serving see images as they are
+    train_s = WindowSampler(store, train_ids, seed=cfg.train.seed, augment=d.augment, augment_pad=d.augment_pad, **kw)
     val_s = WindowSampler(store, val_ids, seed=cfg.train.seed + 1, **kw) if val_ids else None
     meta = {"config": to_dict(cfg), "spec": spec.to_dict(), "stats": store.stats,
             "dataset": {"path": str(store.root), "episodes": len(store), "train_episodes": len(train_ids),
