@@ -42,3 +42,34 @@ def check_store(store: EpisodeStore, need: list[str]) -> None:
                 x = store.read(e["id"], key)
                 if not np.isfinite(x).all():
                     raise DatasetError(f"{where}: key '{key}' contains NaN or inf")
+    check_widths(store)
+
+
+def check_widths(store: EpisodeStore) -> None:
+    """Zero-padded mixed widths (DMC: states padded to 78, actions to 12) must be told apart.
+
+    Applies to DMC datasets and to any dataset whose episodes record ``meta.state_dim``: every episode
+    must record its true ``state_dim`` and ``action_dim``, the columns past them must be zero, and one
+    instruction must not cover tasks of different widths (the policy could not tell which width it acts
+    for). Raises DatasetError naming the episode."""
+    metas = [e.get("meta") or {} for e in store.episodes]
+    if store.info.get("suite") != "dmc" and not any("state_dim" in m for m in metas):
+        return
+    by_instr: dict[str, tuple[int, int, str]] = {}
+    for e, m in zip(store.episodes, metas):
+        where = f"{store.root}: episode {e['id']} (task {e.get('task', '?')})"
+        if "state_dim" not in m or "action_dim" not in m:
+            raise DatasetError(f"{where}: records no true state_dim / action_dim, so tasks of different widths "
+                               "padded to one width cannot be told apart; re-collect it with `baku collect dmc`")
+        widths = {"state": int(m["state_dim"]), "actions": int(m["action_dim"])}
+        for key, w in widths.items():
+            if key in store.keys:
+                x = store.read(e["id"], key)
+                if not 1 <= w <= x.shape[1] or np.any(x[:, w:] != 0):
+                    raise DatasetError(f"{where}: key '{key}' is not zero past its recorded width {w} "
+                                       f"(of {x.shape[1]}); the widths cannot be told apart")
+        seen = by_instr.setdefault(e["instruction"], (widths["state"], widths["actions"], e.get("task", "?")))
+        if seen[:2] != (widths["state"], widths["actions"]):
+            raise DatasetError(f"{where}: instruction {e['instruction']!r} also names task {seen[2]} of widths "
+                               f"state {seen[0]} / action {seen[1]}, this one has {widths['state']} / "
+                               f"{widths['actions']}: give each width its own instruction")

@@ -10,6 +10,7 @@ Layout of a dataset folder::
           actions.npy        float32[T, A]
           proprio.npy        float32[T, P]           (optional)
           state.npy          float32[T, S]           (optional)
+          rewards.npy        float32[T, 1]           (optional: RL-expert demonstrations)
           images.<cam>.npy   uint8[T, H, W, 3]       (any number of cameras)
 
 Why plain ``.npy`` files read by offset: a training window is a contiguous run of
@@ -66,6 +67,8 @@ class Episode:
     state: np.ndarray | None = None
     task: str = ""
     meta: dict[str, Any] = field(default_factory=dict)
+    rewards: np.ndarray | None = None
+    """float32[T, 1] per-step rewards, optional (demonstrations of RL experts, DMC); never a model input."""
 
     def arrays(self) -> dict[str, np.ndarray]:
         out = {"actions": self.actions}
@@ -73,6 +76,8 @@ class Episode:
             out["proprio"] = self.proprio
         if self.state is not None:
             out["state"] = self.state
+        if self.rewards is not None:
+            out["rewards"] = np.asarray(self.rewards).reshape(len(self.rewards), -1)
         for cam, frames in self.images.items():
             out[f"images.{cam}"] = frames
         return out
@@ -339,7 +344,8 @@ class EpisodeStore:
         get = lambda k: self.read(ep, k) if k in self.keys else None  # noqa: E731
         images = {cam: self.read(ep, f"images.{cam}") for cam in self.cameras}
         return Episode(actions=self.read(ep, "actions"), instruction=e["instruction"], images=images,
-                       proprio=get("proprio"), state=get("state"), task=e["task"], meta=e.get("meta", {}))
+                       proprio=get("proprio"), state=get("state"), task=e["task"], meta=e.get("meta", {}),
+                       rewards=get("rewards"))
 
     def iter_episodes(self) -> Iterator[Episode]:
         for i in range(len(self)):
