@@ -53,12 +53,17 @@ class CollectConfig:
     """Give up on a task after this many attempts (0 = 3 x demos + 10)."""
     images: bool = True
     """Render camera images (False: a state-only dataset, ~20x faster to collect)."""
+    experts: str = ""
+    """Folder of trained RL experts (``baku experts dmc --out``) for suites without scripted ones (DMC)."""
 
 
-def _run_episode(env, seed: int, horizon: int, tail: int) -> tuple[Episode | None, int]:
-    """Roll out the expert from ``seed``; returns (episode or None if it failed, steps)."""
+def _run_episode(env, seed: int, horizon: int, tail: int, full: bool = False) -> tuple[Episode | None, int]:
+    """Roll out the expert from ``seed``; returns (episode or None if it failed, steps).
+
+    ``full`` (RL experts of return-scored suites, DMC): no success rule; the whole horizon is recorded and
+    kept, with the rewards, the return and the task's true state / action widths in the episode's meta."""
     obs = env.reset(seed)
-    frames, proprio, state, actions = [], [], [], []
+    frames, proprio, state, actions, rewards = [], [], [], [], []
     success_at = -1
     for t in range(horizon):
         a = env.expert_action()
@@ -66,18 +71,24 @@ def _run_episode(env, seed: int, horizon: int, tail: int) -> tuple[Episode | Non
         proprio.append(obs["proprio"])
         state.append(obs["state"])
         actions.append(a)
-        obs, ok, _ = env.step(a)
+        obs, ok, info = env.step(a)
+        rewards.append(float(info.get("reward", 0.0)))
         if ok and success_at < 0:
             success_at = t
-        if success_at >= 0 and t >= success_at + tail:
+        if not full and success_at >= 0 and t >= success_at + tail:
             break
     steps = len(actions)
-    if success_at < 0:
+    if success_at < 0 and not full:
         return None, steps
     images = {cam: np.stack([f[cam] for f in frames]) for cam in frames[0]}  # {} for state-only
+    meta = {"seed": int(seed), "success_step": int(success_at), "camera": env.camera}
+    if full:
+        meta.update({"return": float(sum(rewards)), "state_dim": int(env.state_dim),
+                     "action_dim": int(env.action_dim)})
     ep = Episode(actions=np.stack(actions).astype(np.float32), instruction=env.task.instruction, images=images,
-                 proprio=np.stack(proprio), state=np.stack(state), task=env.task.name,
-                 meta={"seed": int(seed), "success_step": int(success_at), "camera": env.camera})
+                 proprio=np.stack(proprio) if proprio[0].size else None,  # DMC: no proprio (empty)
+                 state=np.stack(state), task=env.task.name, meta=meta,
+                 rewards=np.asarray(rewards, np.float32)[:, None] if full else None)
     return ep, steps
 
 
@@ -99,11 +110,16 @@ def _work(cfg: CollectConfig, job: dict, emit) -> None:
     suite = get_suite(cfg.suite)
     env = suite.make_env(job["task"], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera,
                          images=cfg.images)
+    full = bool(getattr(suite, "rl_experts", False))
     try:
+        if full:  # trained RL experts (DMC): the policy of the task's expert folder
+            from baku.experts.train import load_expert
+
+            env.expert = load_expert(cfg.experts or "experts/dmc", job["task"])
         got, seed = 0, job["start"]
         while got < job["need"] and seed < job["max_attempts"]:
             t0 = time.perf_counter()
-            ep, steps = _run_episode(env, demo_seed(seed), job["horizon"], cfg.tail)
+            ep, steps = _run_episode(env, demo_seed(seed), job["horizon"], cfg.tail, full=full)
             emit("ep" if ep is not None else "fail",
                  {"task": job["task"], "seed": seed, "steps": steps, "secs": time.perf_counter() - t0, "episode": ep})
             got += ep is not None
@@ -140,10 +156,17 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     probe = suite.make_env(cfg.tasks[0], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera,
                            images=cfg.images)
     probe.close()
+    if getattr(suite, "rl_experts", False):  # every task's expert must exist before anything is written
+        from baku.experts.train import load_expert
+
+        for t in cfg.tasks:
+            load_expert(cfg.experts or "experts/dmc", t)
     settings = {"suite": cfg.suite, "render": cfg.render, "image_size": cfg.image_size,
                 "camera_override": cfg.camera, "tail": cfg.tail, "images": cfg.images}
     info = {**settings, "fps": suite.fps, "action_meaning": suite.action_meaning,
-            "source": f"baku collect {cfg.suite} (scripted experts)", "goal_observable": True,
+            "source": f"baku collect {cfg.suite} ("
+                      + (f"RL experts from {cfg.experts or 'experts/dmc'})" if getattr(suite, "rl_experts", False)
+                         else "scripted experts)"), "goal_observable": True,
             "image_orientation": "rotated 180 degrees from MuJoCo's buffer (physically correct)",
             "seeds": "demo seeds per task: 0, 1, 2, ... (range [0, 1e6)); evaluation uses [1e9, 1e9 + 1e6)",
             "tasks_info": {t: asdict(suite.task(t)) for t in cfg.tasks}}
@@ -162,6 +185,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         if e["task"] in stats:
             s = stats[e["task"]]
             s["successes"] += 1
+            if "return" in e["meta"]:
+                s["return_sum"] = s.get("return_sum", 0.0) + e["meta"]["return"]
             s["attempts"] = max(s["attempts"], int(e["meta"]["seed"]) + 1)
     total = sum(j["need"] for j in jobs)
     bar = tqdm(total=total, desc=f"collect {cfg.suite}", unit="demo", disable=not progress, dynamic_ncols=True)
@@ -181,6 +206,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         if kind == "ep":
             writer.add(p["episode"])
             s["successes"] += 1
+            if "return" in p["episode"].meta:  # RL experts (DMC): the expert's return per task
+                s["return_sum"] = s.get("return_sum", 0.0) + p["episode"].meta["return"]
             bar.update(1)
             bar.set_postfix(task=p["task"][:20], steps_s=f"{frames / max(render_secs, 1e-9):.0f}")
         elif kind == "done" and p["got"] < p["need"]:
@@ -197,6 +224,9 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     wall = time.perf_counter() - t_start
     expert = {t: {**s, "success_rate": s["successes"] / s["attempts"] if s["attempts"] else None}
               for t, s in stats.items()}
+    for s in expert.values():
+        if "return_sum" in s:
+            s["mean_return"] = s.pop("return_sum") / max(1, s["successes"])
     writer = DatasetWriter(cfg.out, meta={"expert": {**old.get("expert", {}), **expert}})
     path = writer.close()
     return {"path": str(path), "episodes": len(writer), "expert": expert, "short": short, "wall_s": wall,
