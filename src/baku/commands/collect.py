@@ -9,11 +9,14 @@ def add_parser(sub) -> None:
     p = sub.add_parser("collect", help="record scripted-expert demonstrations (Meta-World) into a dataset",
                        description="Record scripted-expert demonstrations into a baku dataset. Resumable: re-run "
                                    "the same command after an interruption to continue.")
-    p.add_argument("suite", choices=["metaworld"], help="simulated suite")
+    p.add_argument("suite", choices=["metaworld", "dmc"],
+                   help="simulated suite (dmc: from RL experts trained by `baku experts dmc`, state only)")
     p.add_argument("--tasks", default="paper",
                    help="task set (paper = the 36 tasks of the paper's table, mt10, mt50, easy) or a comma-separated "
                         "list, e.g. drawer-open,button-press-topdown (default: paper)")
-    p.add_argument("--demos", type=int, default=35, help="successful demonstrations per task (paper: 35)")
+    p.add_argument("--demos", type=int, default=None,
+                   help="successful demonstrations per task (default: the paper's, Meta-World 35, DMC 500)")
+    p.add_argument("--experts", default="experts/dmc", help="dmc: the folder of `baku experts dmc --out`")
     p.add_argument("--image-size", type=int, default=84, help="square image size in pixels (paper: 84)")
     p.add_argument("--out", required=True, help="dataset folder to write (built in OUT.partial until complete)")
     p.add_argument("--workers", type=int, default=1,
@@ -35,9 +38,11 @@ def run(args: argparse.Namespace) -> int:
     from baku.suites.collect import CollectConfig, collect
     from baku.suites.render import RenderBackendError
 
-    cfg = CollectConfig(suite=args.suite, tasks=args.tasks, demos=args.demos, image_size=args.image_size,
-                        out=args.out, workers=args.workers, render=args.render, camera=args.camera, tail=args.tail,
-                        images=not args.no_images)
+    dmc = args.suite == "dmc"  # state only unless asked otherwise: DMC policies run on states
+    cfg = CollectConfig(suite=args.suite, tasks=args.tasks, demos=args.demos or (500 if dmc else 35),
+                        image_size=args.image_size, out=args.out, workers=args.workers, render=args.render,
+                        camera=args.camera, tail=args.tail, images=not (args.no_images or dmc),
+                        experts=args.experts if dmc else "")
     try:
         summary = collect(cfg, progress=not args.no_progress)
     except (SuiteError, RenderBackendError) as e:
@@ -57,7 +62,8 @@ def format_summary(summary: dict) -> str:
              "expert success per task (kept / attempts):"]
     for task, s in summary["expert"].items():
         rate = "n/a" if s["success_rate"] is None else f"{100 * s['success_rate']:.0f}%"
-        lines.append(f"  {task:32s} {s['successes']:4d} / {s['attempts']:<4d} {rate}")
+        ret = f"  mean return {s['mean_return']:.0f}" if "mean_return" in s else ""
+        lines.append(f"  {task:32s} {s['successes']:4d} / {s['attempts']:<4d} {rate}{ret}")
     if summary["short"]:
         lines.append("WARNING: gave up before reaching --demos for: " + ", ".join(summary["short"]))
     return "\n".join(lines)
