@@ -99,3 +99,29 @@ def test_rows_are_evaluated_and_the_table_reports_their_success(tmp_path, monkey
     calls.clear()
     again = run_group("chunking", base, out, eval_kw, log=lambda *a: None)  # trained and evaluated: reused
     assert calls == [] and [r["success"] for r in again["rows"]] == [r["success"] for r in res["rows"]]
+
+
+def test_inference_rows_reuse_one_trained_run_and_pass_their_eval_settings(toy, tmp_path, monkeypatch):
+    import baku.eval.runner as runner
+
+    seen = []
+
+    def fake_eval(run_dir, out=None, **kw):  # the toy suite has no simulator: record what each row asks for
+        seen.append((str(run_dir), kw.get("ensemble")))
+        return {"mean": {"rate": 0.5, "ci95": [0.1, 0.9], "episodes": 2}, "success_rule": "any", "by_rule": {}}
+
+    monkeypatch.setattr(runner, "evaluate_checkpoint", fake_eval)
+    logs: list[str] = []
+    res = run_group("inference", _base(toy), tmp_path, {"episodes": 2, "success": "any"}, log=logs.append)
+    assert (tmp_path / "inference-0").exists() and not (tmp_path / "inference-1").exists()
+    assert [r["run"] for r in res["rows"]] == [str(tmp_path / "inference-0")] * 3
+    assert [e for _, e in seen] == ["exp", "open_loop", "first"]
+    assert sum("trained for an earlier row" in line for line in logs) == 2
+
+
+def test_lever_rows_train_with_their_overrides(toy, tmp_path):
+    res = run_group("augment", _base(toy), tmp_path, None, log=lambda *_: None)
+    cfgs = [json.loads((tmp_path / f"augment-{i}" / "config.json").read_text()) for i in range(2)]
+    assert [c["data"]["augment"] for c in cfgs] == ["none", "shift"]
+    assert "success per train hour" in (tmp_path / "ablation_augment.md").read_text()
+    assert len(res["rows"]) == 2

@@ -11,10 +11,10 @@ from __future__ import annotations
 import copy
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from baku.config import Config, apply_overrides, model_size_overrides
+from baku.config import Config, apply_overrides, model_size_overrides, to_dict
 
 SUITE_COLUMN = {"libero": 0, "metaworld": 1, "dmc": 2}
 
@@ -24,6 +24,12 @@ class Row:
     label: str
     overrides: list[str]
     paper: tuple[float | None, float | None, float | None]  # LIBERO-90, Meta-World, DMC
+    eval: dict = field(default_factory=dict)
+    """Evaluation settings of this row (``EvalConfig`` fields, e.g. ``ensemble``): a row that differs
+    from an earlier one only here reuses that row's trained run instead of training again."""
+
+
+NONE3 = (None, None, None)
 
 
 GROUPS: dict[str, list[Row]] = {
@@ -53,6 +59,17 @@ GROUPS: dict[str, list[Row]] = {
                  Row("separate encoders", ["model.separate_encoders=true"], (None, None, None))],
     "tokens": [Row("separate tokens", [], (None, None, None)),
                Row("one concatenated token", ["model.tokens=concat"], (None, None, None))],
+    # Levers beyond the paper (issue 14): training-side rows train; inference-side rows reuse one run.
+    "augment": [Row("no augmentation (paper)", [], NONE3),
+                Row("random shift, pad 4", ["data.augment=shift", "data.augment_pad=4"], NONE3)],
+    "schedule": [Row("constant lr 1e-4 (paper)", [], NONE3),
+                 Row("cosine, 200-step warm-up", ["train.schedule=cosine", "train.warmup_steps=200"], NONE3),
+                 Row("cosine, 200-step warm-up, lr 3e-4",
+                     ["train.schedule=cosine", "train.warmup_steps=200", "train.lr=3e-4"], NONE3)],
+    "ema": [Row("no EMA (paper)", [], NONE3), Row("EMA 0.999", ["train.ema=0.999"], NONE3)],
+    "inference": [Row("temporal ensembling, m = 0.01 (paper)", [], NONE3, eval={"ensemble": "exp"}),
+                  Row("open-loop chunks", [], NONE3, eval={"ensemble": "open_loop"}),
+                  Row("first action only", [], NONE3, eval={"ensemble": "first"})],
 }
 
 
@@ -75,20 +92,29 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print) -> 
     prev = json.loads(table.read_text()) if table.exists() else {}
     results = {"group": group, "suite": base.suite, "steps": base.train.steps, "dataset": base.data.path,
                "rows": []}
+    trained: dict[str, tuple[Path, float]] = {}  # training config -> (run, train seconds) of this group
     for i, row in enumerate(rows(group)):
         cfg = copy.deepcopy(base)  # a fresh copy per row
         apply_overrides(cfg, [*row.overrides, f"train.out_dir={out}", f"train.run_name={group}-{i}"])
-        log(f"[ablate {group}] row {i + 1}/{len(rows(group))}: {row.label} {row.overrides or '(base)'}")
+        log(f"[ablate {group}] row {i + 1}/{len(rows(group))}: {row.label} "
+            f"{row.overrides or '(base)'}{f' eval {row.eval}' if row.eval else ''}")
+        key = json.dumps({**to_dict(cfg), "train": {**to_dict(cfg)["train"], "run_name": ""}}, sort_keys=True)
         run_dir = out / f"{group}-{i}"
         done = trained_steps(run_dir)
         t0 = time.time()
-        if done < cfg.train.steps:  # a re-run of the same command resumes: finished rows are kept
-            train(cfg, resume=str(run_dir) if done else None)
+        if key in trained:  # differs from an earlier row only in evaluation: the same weights
+            run_dir, train_s = trained[key]
+            done = trained_steps(run_dir)
+            log(f"[ablate {group}] evaluating {run_dir} (trained for an earlier row)")
         else:
-            log(f"[ablate {group}] {run_dir} already trained to step {done}; reusing it")
-        train_s = time.time() - t0 if done < cfg.train.steps else _previous(prev, i, "train_s", 0.0)
-        entry = {"label": row.label, "overrides": row.overrides, "run": str(run_dir), "train_s": round(train_s, 1),
-                 "paper": row.paper[col] if col is not None else None}
+            if done < cfg.train.steps:  # a re-run of the same command resumes: finished rows are kept
+                train(cfg, resume=str(run_dir) if done else None)
+            else:
+                log(f"[ablate {group}] {run_dir} already trained to step {done}; reusing it")
+            train_s = time.time() - t0 if done < cfg.train.steps else _previous(prev, i, "train_s", 0.0)
+            trained[key] = (run_dir, train_s)
+        entry = {"label": row.label, "overrides": row.overrides, "eval": row.eval, "run": str(run_dir),
+                 "train_s": round(train_s, 1), "paper": row.paper[col] if col is not None else None}
         if eval_kw is not None:
             from baku.eval.runner import evaluate_checkpoint
 
@@ -97,7 +123,7 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print) -> 
             res = json.loads((ev_dir / "results.json").read_text()) if done >= cfg.train.steps and (
                 ev_dir / "results.json").exists() else None
             if res is None or res.get("success_rule", "any") != rule:  # reuse only an evaluation under this rule
-                res = evaluate_checkpoint(run_dir, out=ev_dir, **eval_kw)
+                res = evaluate_checkpoint(run_dir, out=ev_dir, **{**eval_kw, **row.eval})
             entry.update({"success": res["mean"]["rate"], "ci95": res["mean"]["ci95"],
                           "episodes": res["mean"]["episodes"], "success_rule": rule,
                           "by_rule": {k: {"rate": v["rate"], "ci95": v["ci95"]}
@@ -123,8 +149,8 @@ def markdown(results: dict) -> str:
     lines = [f"Ablation **{results['group']}** on {results['suite']} ({results['steps']} steps, dataset "
              f"`{results['dataset']}`), one run per row, everything else fixed; success rule `{rule}`"
              + (" (both rules given, from the same episodes)." if both else "."), "",
-             "| variant | " + " | ".join(f"success `{c}` (95% CI)" for c in cols) + " | paper | train time |",
-             "|---|" + "---|" * len(cols) + "---|---|"]
+             "| variant | " + " | ".join(f"success `{c}` (95% CI)" for c in cols) + " | paper | train time | "
+             "success per train hour |", "|---|" + "---|" * len(cols) + "---|---|---|"]
     for r in results["rows"]:
         cells = []
         for c in cols:
@@ -132,5 +158,7 @@ def markdown(results: dict) -> str:
                                                       else None)
             cells.append("—" if v is None else f"{v['rate']:.2f} [{v['ci95'][0]:.2f}, {v['ci95'][1]:.2f}]")
         paper = "—" if r["paper"] is None else f"{r['paper']:.2f}"
-        lines.append(f"| {r['label']} | " + " | ".join(cells) + f" | {paper} | {r['train_s'] / 60:.1f} min |")
+        per_hour = (f"{r['success'] / (r['train_s'] / 3600):.2f}" if "success" in r and r["train_s"] > 0 else "—")
+        lines.append(f"| {r['label']} | " + " | ".join(cells) + f" | {paper} | {r['train_s'] / 60:.1f} min | "
+                     f"{per_hour} |")
     return "\n".join(lines) + "\n"
