@@ -1,0 +1,131 @@
+"""The inference runtime under a ``baku.policy.Policy``: PyTorch eager (``torch``) or ONNX Runtime (``onnx``).
+
+``Policy`` builds the graph inputs (history stacking, instruction -> index) and keeps the temporal
+ensembling either way; only the network's forward changes. With ``onnx``:
+
+- ``Policy.from_checkpoint(ckpt, runtime="onnx")`` exports the checkpoint (``baku.export.onnx_export``)
+  into ``export_dir`` (reused when it already holds an export of the same weights and config) or into a
+  temporary folder (a few seconds), then loads it;
+- ``Policy.from_export(folder)`` loads an export alone (the checkpoint is not needed).
+
+The graph runs no text encoder, so an ONNX policy accepts only the instructions it was trained on.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+import baku.serve.protocol  # noqa: F401  (makes baku_client importable from a source checkout)
+from baku_client.exported import META_NAME, ExportedNetwork, ExportError, InputError, RuntimeMissing  # noqa: F401
+
+RUNTIMES = ("torch", "onnx")
+INSTALL = "pip install 'baku[onnx]'  (onnx, onnxruntime, onnxscript)"
+
+
+class RuntimeUnavailable(RuntimeError):
+    """The runtime asked for cannot run here (onnxruntime missing, the head cannot export, ...)."""
+
+
+def check_runtime(runtime: str) -> str:
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime {runtime!r}: choose one of {list(RUNTIMES)}")
+    if runtime == "onnx":
+        for mod in ("onnxruntime", "onnx", "onnxscript"):
+            try:
+                __import__(mod)
+            except ImportError:
+                raise RuntimeUnavailable(f"--runtime onnx needs the '{mod}' package, which is not installed; "
+                                         f"install the onnx extra: {INSTALL}") from None
+    return runtime
+
+
+def is_export(path) -> bool:
+    """True for a folder written by ``baku export ... --format onnx``."""
+    return (Path(path) / META_NAME).is_file()
+
+
+def _matches(folder: Path, meta: dict) -> bool:
+    from baku.eval.shard import weights_hash
+    from baku.export.onnx_export import config_hash
+
+    try:
+        md = json.loads((folder / META_NAME).read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return (md.get("config_hash") == config_hash(meta.get("config") or {})
+            and md.get("weights_sha256") == weights_hash(meta.get("path")))
+
+
+def ensure_export(model, meta: dict, export_dir=None, deterministic: bool = False, log=print) -> Path:
+    """An export folder of this checkpoint: ``export_dir`` if it already holds one of the same weights and
+    config, else a new export there (or in a temporary folder when export_dir is None)."""
+    from baku.export.onnx_export import export_onnx
+
+    if export_dir is not None:
+        d = Path(export_dir)
+        if is_export(d):
+            if _matches(d, meta):
+                return d
+            raise RuntimeUnavailable(f"{d} holds an export of another checkpoint or config (config_hash / "
+                                     "weights_sha256 differ); give an empty or new --export-dir")
+        out = d
+    else:
+        out = Path(tempfile.mkdtemp(prefix="baku-onnx-")) / "export"
+    try:
+        return export_onnx(model, meta, out, deterministic=deterministic, log=log)
+    except ExportError as e:
+        raise RuntimeUnavailable(f"--runtime onnx: {e}") from None
+
+
+class OnnxBackend:
+    """Policy's forward on ONNX Runtime: numpy graph inputs -> float32 chunks [N, q, A]."""
+
+    name = "onnx"
+
+    def __init__(self, folder, threads: int = 0):
+        check_runtime("onnx")
+        self.net = ExportedNetwork(folder, threads=threads)
+        self.meta = self.net.meta
+        self.folder = Path(folder)
+
+    def check_against(self, model) -> None:
+        """Refuse an export whose sizes disagree with the checkpoint's model (names the field)."""
+        md, s = self.meta, model.spec
+        want = {"cameras": list(model.cameras), "image_size": s.image_size if model.cameras else 0,
+                "proprio_dim": s.proprio_dim if model.use_proprio else 0,
+                "state_dim": s.state_dim if model.use_state else 0, "action_dim": s.action_dim,
+                "chunk": model.chunk, "history": model.history,
+                "instructions": list(s.instructions) if model.use_lang else []}
+        for k, v in want.items():
+            if md.get(k) != v:
+                raise ExportError(f"{self.folder}: export metadata field {k!r} is {md.get(k)!r}, the checkpoint's "
+                                  f"policy has {v!r}")
+
+    def predict(self, batch: dict[str, np.ndarray]) -> np.ndarray:
+        return self.net.run(batch)
+
+
+def add_runtime_args(p) -> None:
+    """``--runtime`` and ``--export-dir`` for the commands that run a policy (eval, serve, act)."""
+    p.add_argument("--runtime", choices=list(RUNTIMES), default="torch",
+                   help="inference runtime: torch (PyTorch eager, default) or onnx (ONNX Runtime; exports the "
+                        "checkpoint first unless CHECKPOINT is an export folder; needs the onnx extra)")
+    p.add_argument("--export-dir", default=None, metavar="DIR",
+                   help="--runtime onnx: keep the export in DIR and reuse it next time (default: a temporary "
+                        "folder, re-exported each start, a few seconds)")
+
+
+def policy_from_args(args, threads: int = 0, **kw):
+    """The Policy of ``args.checkpoint`` with ``args.runtime``; runtime problems become UserErrors."""
+    from baku.cli import UserError
+    from baku.policy import Policy
+
+    try:
+        return Policy.from_checkpoint(args.checkpoint, runtime=args.runtime, export_dir=args.export_dir,
+                                      threads=threads, **kw)
+    except (RuntimeUnavailable, ExportError) as e:
+        raise UserError(str(e)) from None

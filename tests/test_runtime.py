@@ -1,0 +1,169 @@
+"""``--runtime torch|onnx``: the ensembling state is identical across runtimes over an episode; the torch-free
+in-process runner (baku_client.runner) imports and runs without torch and ensembles as baku does; baku act /
+baku serve run on ONNX Runtime; a missing onnxruntime says which extra to install."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("onnxruntime")
+
+from baku.ensemble import TemporalEnsembler  # noqa: E402
+from baku.policy import Policy  # noqa: E402
+
+CLIENT_DIR = Path(__file__).resolve().parents[1] / "clients" / "python"
+CAMS, SIZE, PDIM, ADIM = ["front", "wrist"], 32, 5, 4
+INSTR = "reach the red cube"
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    """(checkpoint, export folder) of a random two-camera + proprio tiny policy."""
+    from baku.serve.random_checkpoint import random_checkpoint
+
+    tmp = tmp_path_factory.mktemp("rt")
+    ck = random_checkpoint(tmp, cameras=CAMS, image_size=SIZE, proprio_dim=PDIM, action_dim=ADIM)
+    pol = Policy.from_checkpoint(ck, runtime="onnx", export_dir=tmp / "onnx")
+    return ck, tmp / "onnx", pol
+
+
+def _obs(n: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    return {"images": {c: rng.integers(0, 256, (n, SIZE, SIZE, 3), dtype=np.uint8) for c in CAMS},
+            "proprio": rng.normal(size=(n, PDIM)).astype(np.float32), "instruction": INSTR}
+
+
+def test_ensembling_state_identical_across_runtimes_over_an_episode(setup):
+    ck, export, onnx_pol = setup
+    torch_pol = Policy.from_checkpoint(ck)
+    for p in (torch_pol, onnx_pol):
+        p.reset(num_envs=2)
+    for t in range(14):
+        if t == 6:  # env 1 starts a new episode mid-way
+            torch_pol.reset(env_ids=[1])
+            onnx_pol.reset(env_ids=[1])
+        ids = [0, 1] if t % 3 else [0]  # env 1 skips some steps
+        obs = _obs(len(ids), t)
+        a, b = torch_pol.act(obs, env_ids=ids), onnx_pol.act(obs, env_ids=ids)
+        assert np.abs(a - b).max() < 1e-5
+    e, f = torch_pol._ens, onnx_pol._ens
+    assert (e.t == f.t).all() and (e.valid == f.valid).all() and (e.slot_step == f.slot_step).all()
+    assert e.t.tolist() == [14, 5]
+    assert np.abs(e.buf - f.buf).max() < 1e-5 and np.abs(e.buf).max() > 1e-3
+    # the export folder is reused (same weights and config), not exported again
+    again = Policy.from_checkpoint(ck, runtime="onnx", export_dir=export)
+    assert again.backend.folder == Path(export)
+
+
+def test_client_ensembler_matches_baku_on_the_same_chunk_sequence():
+    from baku_client.runner import Ensembler
+
+    rng = np.random.default_rng(0)
+    ours, theirs = TemporalEnsembler(3, 5, 2, m=0.3), Ensembler(3, 5, 2, m=0.3)
+    for t in range(40):
+        ids = np.flatnonzero(rng.random(3) < 0.7)
+        if not len(ids):
+            continue
+        if t % 11 == 10:
+            ours.reset([ids[0]])
+            theirs.reset([ids[0]])
+        chunks = rng.normal(size=(len(ids), 5, 2))
+        assert np.array_equal(ours.update(chunks, ids), theirs.update(chunks, ids))
+    assert np.array_equal(ours.buf, theirs.buf) and np.array_equal(ours.t, theirs.t)
+
+
+@pytest.mark.parametrize("mode", ["exp", "open_loop", "first"])
+def test_local_runner_acts_as_the_onnx_policy(setup, mode):
+    from baku_client.runner import LocalPolicy
+
+    ck, export, _ = setup
+    pol = Policy.from_export(export, ensemble=mode)
+    local = LocalPolicy(export, ensemble=mode)
+    for t in range(9):
+        obs = _obs(1, 100 + t)
+        assert np.abs(pol.act(obs) - local.act(obs)).max() < 1e-6
+    from baku_client.exported import InputError
+
+    with pytest.raises(InputError, match="images.wrist' is missing"):
+        local.act({"images": {"front": np.zeros((SIZE, SIZE, 3), np.uint8)}, "proprio": np.zeros(PDIM),
+                   "instruction": INSTR})
+    with pytest.raises(InputError, match="not one this exported policy"):
+        local.act({**_obs(1, 0), "instruction": "dance"})
+
+
+def test_runner_imports_and_runs_without_torch(setup):
+    _, export, pol = setup
+    obs = _obs(1, 7)
+    expected = Policy.from_export(export).act(obs)
+    np.savez(export.parent / "obs.npz", front=obs["images"]["front"], wrist=obs["images"]["wrist"],
+             proprio=obs["proprio"], expected=expected)
+    from test_client_package import BLOCK_TORCH  # the client tests' import blocker for torch and baku
+
+    code = BLOCK_TORCH + rf"""
+import numpy as np
+from baku_client.runner import LocalPolicy
+d = np.load({str(export.parent / 'obs.npz')!r})
+p = LocalPolicy({str(export)!r}, threads=1)
+a = p.act({{"images": {{"front": d["front"], "wrist": d["wrist"]}}, "proprio": d["proprio"], "instruction": {INSTR!r}}})
+assert np.abs(a - d["expected"]).max() < 1e-6, (a, d["expected"])
+assert not any(m.split(".")[0] in ("torch", "baku") for m in sys.modules)
+print("ok")
+"""
+    env = {**os.environ, "PYTHONPATH": str(CLIENT_DIR)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_missing_onnxruntime_names_the_extra(setup, monkeypatch, capsys):
+    from baku.cli import main
+    from baku.export.runtime import RuntimeUnavailable
+
+    ck, export, _ = setup
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import onnxruntime -> ImportError
+    with pytest.raises(RuntimeUnavailable, match=r"baku\[onnx\]"):
+        Policy.from_checkpoint(ck, runtime="onnx")
+    assert main(["act", str(ck), "--dataset", str(Path(ck).parents[2] / "data"), "--runtime", "onnx"]) == 2
+    assert "baku[onnx]" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="runtime 'tensorrt'"):
+        Policy.from_checkpoint(ck, runtime="tensorrt")
+
+
+def test_act_command_runtime_choice(setup, capsys):
+    from baku.cli import main
+
+    ck, export, _ = setup
+    data = str(Path(ck).parents[2] / "data")
+    res = {}
+    for rt in ("torch", "onnx"):
+        assert main(["act", str(ck), "--dataset", data, "--steps", "6", "--json", "--runtime", rt,
+                     "--export-dir", str(export)]) == 0
+        res[rt] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert abs(res["torch"]["mse"] - res["onnx"]["mse"]) < 1e-5
+    assert np.allclose(res["torch"]["first_actions"], res["onnx"]["first_actions"], atol=1e-4)
+
+
+def test_serve_with_onnx_runtime(setup):
+    from baku_client import PolicyClient, PolicyError
+    from baku.serve.process import ServerProcess
+
+    ck, export, _ = setup
+    local = Policy.from_export(export)
+    with ServerProcess(ck, "--runtime", "onnx", "--export-dir", str(export)) as srv:
+        client = PolicyClient(srv.url, timeout=10)
+        assert client.metadata["runtime"] == "onnx" and client.metadata["accepts_new_instructions"] is False
+        for t in range(4):
+            obs = _obs(1, 50 + t)
+            a = client.infer({"images": {c: v[0] for c, v in obs["images"].items()}, "proprio": obs["proprio"][0],
+                              "instruction": INSTR})["action"]
+            assert np.abs(a - local.act(obs)[0]).max() < 1e-5
+        with pytest.raises(PolicyError):
+            client.infer({"images": {c: v[0] for c, v in _obs(1, 0)["images"].items()},
+                          "proprio": np.zeros(PDIM, np.float32), "instruction": "an instruction never trained"})
+        client.close()
