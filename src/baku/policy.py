@@ -11,6 +11,10 @@ Observations are raw and batched over N environments::
 ``act(obs)`` returns unnormalized float32[N, A] actions for the current step, after
 temporal ensembling (or open-loop chunk execution, or first action; ``policy.ensemble``).
 Call ``reset()`` (or ``reset(env_ids)``) at the start of each episode.
+
+``runtime="onnx"`` (``from_checkpoint(..., runtime="onnx")`` or ``from_export(folder)``) runs the
+network on ONNX Runtime instead of PyTorch (``baku.export.runtime``); everything around the forward
+(checks, history, ensembling) is this same code.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from baku.models.arch import make_model
 from baku.train.checkpoint import load_weights, read_meta
 
 
-_PER_ENV = ("lang", "goal_images")  # one per env, not one per history step
+_PER_ENV = ("lang", "instruction", "goal_images")  # one per env, not one per history step
 
 
 class ObservationError(ValueError):
@@ -36,8 +40,14 @@ class ObservationError(ValueError):
 
 class Policy:
     def __init__(self, model: BakuModel, meta: dict, device: str = "cpu", ensemble: str | None = None,
-                 ensemble_m: float | None = None, allow_new_instructions: bool = True):
+                 ensemble_m: float | None = None, allow_new_instructions: bool = True, backend=None):
         self.model = model.to(device).eval()
+        # backend: None = the PyTorch model's forward; else an object with predict(numpy inputs) -> chunks
+        # (baku.export.runtime.OnnxBackend), which bakes in the trained instructions and nothing else.
+        self.backend = backend
+        self.runtime = "torch" if backend is None else backend.name
+        if backend is not None:
+            allow_new_instructions = False
         if self.model.cfg.train.channels_last:  # the model feeds channels-last images; match the conv weights
             self.model.to(memory_format=torch.channels_last)
         self.device, self.meta = device, meta
@@ -51,7 +61,16 @@ class Policy:
         self.last_chunk: np.ndarray | None = None
 
     @classmethod
-    def from_checkpoint(cls, path, device: str = "cpu", **kw) -> "Policy":
+    def from_checkpoint(cls, path, device: str = "cpu", runtime: str = "torch", export_dir=None, threads: int = 0,
+                        deterministic: bool = False, **kw) -> "Policy":
+        """runtime "onnx": export the checkpoint into ``export_dir`` (reused if it holds this checkpoint's
+        export; default a temporary folder) and run it on ONNX Runtime with ``threads`` (0 = its default).
+        A path that is an export folder itself loads it (``from_export``)."""
+        from baku.export.runtime import check_runtime, is_export
+
+        check_runtime(runtime)
+        if runtime == "onnx" and is_export(path):
+            return cls.from_export(path, threads=threads, **kw)
         meta = read_meta(path)
         cfg = from_dict(meta["config"])
         model = make_model(cfg, ModelSpec(**meta["spec"]), meta["stats"])  # model.arch: BAKU, RT-1 or MT-ACT
@@ -59,7 +78,27 @@ class Policy:
         if missing or unexpected:
             raise ValueError(f"checkpoint {meta['path']} does not fit this baku version: missing {missing[:5]}, "
                              f"unexpected {unexpected[:5]}")
+        if runtime == "onnx":
+            from baku.export.runtime import OnnxBackend, ensure_export
+
+            backend = OnnxBackend(ensure_export(model, meta, export_dir, deterministic=deterministic), threads)
+            backend.check_against(model)
+            kw["backend"] = backend
         return cls(model, meta, device=device, **kw)
+
+    @classmethod
+    def from_export(cls, folder, threads: int = 0, **kw) -> "Policy":
+        """A policy from an export folder alone (``baku export CKPT --format onnx``), run on ONNX Runtime.
+        The model object only describes the network (sizes, config); its weights are never used."""
+        from baku.export.runtime import OnnxBackend
+
+        backend = OnnxBackend(folder, threads)
+        md = backend.meta
+        model = BakuModel(from_dict(md["config"]), ModelSpec(**md["spec"]), md["stats"])
+        backend.check_against(model)
+        meta = {"config": md["config"], "spec": md["spec"], "stats": md["stats"], "step": md.get("step", 0),
+                "path": str(folder), "export": md}
+        return cls(model, meta, backend=backend, **kw)
 
     # --- description ---------------------------------------------------------------------------
     @property
@@ -77,7 +116,7 @@ class Policy:
                 "action_dim": s.action_dim, "action_meaning": s.action_meaning, "chunk": self.chunk,
                 "history": self.model.history, "control_hz": s.fps, "instructions": list(s.instructions),
                 "suite": self.cfg.suite, "step": self.step, "ensemble": self.mode,
-                "accepts_new_instructions": self.allow_new_instructions}
+                "accepts_new_instructions": self.allow_new_instructions, "runtime": self.runtime}
 
     # --- episode state ---------------------------------------------------------------------------
     def reset(self, num_envs: int | None = None, env_ids=None) -> None:
@@ -178,22 +217,35 @@ class Policy:
             if not isinstance(instr, (list, tuple)) or len(instr) != n or not all(isinstance(t, str) and t.strip()
                                                                                   for t in instr):
                 raise ObservationError(f"key 'instruction' must be a non-empty string or a list of {n} strings")
-            arrays["lang"] = self.embed_instructions([t.strip() for t in instr])
+            if self.backend is not None:  # the graph holds the embedding table: it takes indices
+                try:
+                    arrays["instruction"] = self.backend.net.instruction_index([t.strip() for t in instr])
+                except ValueError as e:
+                    raise ObservationError(str(e)) from None
+            else:
+                arrays["lang"] = self.embed_instructions([t.strip() for t in instr])
         return n, arrays
 
     def predict_chunk(self, obs: dict, _arrays=None) -> np.ndarray:
         """Stateless: the action chunk [N, q, A] for these observations as the only history."""
         n, arrays = _arrays if _arrays is not None else self._check(obs)
-        batch = self._batch({k: v[:, None] for k, v in arrays.items() if k not in _PER_ENV}, arrays)
-        with torch.inference_mode():
-            return self.model.predict(batch).cpu().numpy()
+        h = self.model.history if self.backend is not None else 1  # the graph has a fixed history length
+        return self._forward(self._batch({k: np.repeat(v[:, None], h, axis=1) for k, v in arrays.items()
+                                          if k not in _PER_ENV}, arrays))
 
-    def _batch(self, per_step: dict[str, np.ndarray], arrays: dict) -> dict[str, torch.Tensor]:
-        batch = {k: torch.from_numpy(v).to(self.device) for k, v in per_step.items()}
+    def _batch(self, per_step: dict[str, np.ndarray], arrays: dict) -> dict[str, np.ndarray]:
+        batch = dict(per_step)
         for k in _PER_ENV:
             if k in arrays:
-                batch[k] = torch.from_numpy(arrays[k]).to(self.device)
+                batch[k] = arrays[k]
         return batch
+
+    def _forward(self, batch: dict[str, np.ndarray]) -> np.ndarray:
+        """Network inputs (numpy, [N, T, ...] per step, [N, ...] per env) -> action chunks float32 [N, q, A]."""
+        if self.backend is not None:
+            return self.backend.predict(batch)
+        with torch.inference_mode():
+            return self.model.predict({k: torch.from_numpy(v).to(self.device) for k, v in batch.items()}).cpu().numpy()
 
     def act(self, obs: dict, env_ids=None) -> np.ndarray:
         """Actions float32[N, A] for the current step of each env (``env_ids`` = a subset of envs)."""
@@ -224,13 +276,10 @@ class Policy:
             need = self._exec.needs_query()[ids]
             chunks = None
             if need.any():
-                sub = {k: v[torch.from_numpy(need)] for k, v in batch.items()}
-                with torch.inference_mode():
-                    chunks = self.model.predict(sub).cpu().numpy()
+                chunks = self._forward({k: v[need] for k, v in batch.items()})
             self.last_chunk = chunks
             return self._exec.update(chunks, ids[need], ids)
-        with torch.inference_mode():
-            chunks = self.model.predict(batch).cpu().numpy()
+        chunks = self._forward(batch)
         self.last_chunk = chunks
         if self.mode == "first":
             return chunks[:, 0].astype(np.float32)
