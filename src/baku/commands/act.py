@@ -21,17 +21,19 @@ def add_parser(sub) -> None:
     p.add_argument("--instruction", help="override the episode's instruction")
     p.add_argument("--steps", type=int, default=0, help="only the first N steps (0 = all)")
     p.add_argument("--json", action="store_true")
+    from baku.export.runtime import add_runtime_args
+    add_runtime_args(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from baku.data.store import EpisodeStore
-    from baku.policy import Policy
+    from baku.export.runtime import policy_from_args
 
     store = EpisodeStore(args.dataset)
     if not 0 <= args.episode < len(store):
         raise UserError(f"--episode {args.episode} is out of range (the dataset has {len(store)} episodes)")
-    pol = Policy.from_checkpoint(args.checkpoint)
+    pol = policy_from_args(args)
     ep = store.episode(args.episode)
     T = len(ep.actions) if args.steps <= 0 else min(args.steps, len(ep.actions))
     instr = args.instruction or ep.instruction

@@ -61,6 +61,8 @@ def add_parser(sub) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch threads for inference (default: automatic)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--no-progress", action="store_true", help="print no progress bar")
+    from baku.export.runtime import add_runtime_args
+    add_runtime_args(p)
     p.set_defaults(func=run)
 
     m = argparse.ArgumentParser(prog="baku eval merge",
@@ -107,7 +109,11 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(e)) from None
     ck = resolve(args.checkpoint)
     out = Path(args.out) if args.out else ck / ("eval-shards" if shard else "eval")
-    policy = Policy.from_checkpoint(ck)
+    if args.runtime == "torch":
+        policy = Policy.from_checkpoint(ck)
+    else:  # ONNX Runtime threads: as the runner picks torch's (1 beside render workers)
+        from baku.export.runtime import policy_from_args
+        policy = policy_from_args(args, threads=args.threads or (1 if args.workers else 0))
     cfg = EvalConfig(tasks=args.tasks, episodes=args.episodes, workers=args.workers, envs=args.envs,
                      horizon=args.horizon, success=args.success, videos=args.videos, seed_offset=args.seed_offset,
                      threads=args.threads, out=str(out), progress=not args.no_progress, ensemble=args.ensemble,

@@ -55,6 +55,8 @@ def add_parser(sub) -> None:
     p.add_argument("--no-new-instructions", action="store_true",
                    help="refuse instructions the policy was not trained on (no text encoder at serve time)")
     p.add_argument("--quiet", action="store_true", help="do not log sessions")
+    from baku.export.runtime import add_runtime_args
+    add_runtime_args(p)
     p.set_defaults(func=run)
 
 
@@ -119,7 +121,14 @@ def run(args) -> int:
     kw = {"allow_new_instructions": not args.no_new_instructions}
     if args.ensemble:
         kw["ensemble"] = args.ensemble
-    policy = Policy.from_checkpoint(args.checkpoint, device=args.device, **kw)
+    if args.runtime == "onnx":
+        if args.precision != "fp32" or args.device != "cpu":
+            raise UserError("--precision bf16 and --device apply to --runtime torch; ONNX Runtime runs fp32 on CPU")
+        from baku.export.runtime import policy_from_args
+        kw["allow_new_instructions"] = False  # the graph bakes in the trained instructions only
+        policy = policy_from_args(args, threads=args.threads, **kw)
+    else:
+        policy = Policy.from_checkpoint(args.checkpoint, device=args.device, **kw)
     d = policy.describe()
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     server = PolicyServer(policy, token=token, max_message_bytes=int(args.max_message_mb * (1 << 20)) or None,
