@@ -18,7 +18,7 @@ TINY = {
                                         "train.lr=1e-3", "model.mtact_backbone_lr=1e-3"],
 }
 RUN = ["train.progress=false", "train.log_every=5", "train.batch_size=8", "data.val_fraction=0",
-       "train.precision=fp32"]
+       "train.precision=fp32", "train.threads=1", "train.fused_kernels=false"]
 
 
 def tiny_cfg(arch: str, extra: list[str] = ()):
