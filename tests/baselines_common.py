@@ -79,6 +79,40 @@ def losses(run) -> dict[int, float]:
     return {r["step"]: r["loss"] for r in rows if "loss" in r}
 
 
+def assert_resume_is_exact(arch: str, data, tmp_path, steps: int = 6) -> None:
+    """Stop a run half way, resume it from its checkpoint: the weights of the straight run, bit for bit."""
+    from baku.config import from_dict
+    from baku.train.checkpoint import read_meta
+    from baku.train.loop import train
+
+    straight = train_tiny(arch, data, tmp_path, "s", steps)
+    paused = train_tiny(arch, data, tmp_path, "p", steps, max_steps=steps // 2)
+    train(from_dict(read_meta(paused)["config"]), resume=paused)
+    assert_same_weights(straight, paused)
+
+
+def serve_episode(run, data):
+    """(ServerProcess serving ``run``, the first episode of ``data``): with-block and observations for a client."""
+    from baku.data.store import EpisodeStore
+    from baku.serve.process import ServerProcess
+
+    ep = EpisodeStore(data).episode(0)
+    obs = [{"images": {"front": ep.images["front"][t]}, "proprio": ep.proprio[t], "instruction": ep.instruction}
+           for t in range(3)]
+    return ServerProcess(run), obs
+
+
+def libero_spec():
+    """LIBERO's data spec (2 cameras of 128 px, proprio 9, action 7) and statistics, for parameter counts."""
+    from baku.models.baku import ModelSpec
+
+    spec = ModelSpec(cameras=["agentview", "eye_in_hand"], action_dim=7, proprio_dim=9, image_size=128,
+                     instructions=["x"])
+    stats = {k: {"min": [-1.0] * d, "max": [1.0] * d, "mean": [0.0] * d, "std": [1.0] * d}
+             for k, d in (("actions", 7), ("proprio", 9))}
+    return spec, stats
+
+
 def assert_same_weights(a, b) -> None:
     from baku.train.checkpoint import load_weights
 

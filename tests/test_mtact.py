@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from baselines_common import (assert_same_weights, losses, mode_overrides, random_batch, spec_and_stats, tiny_cfg,
+from baselines_common import (assert_resume_is_exact, libero_spec, losses, serve_episode, mode_overrides, random_batch, spec_and_stats, tiny_cfg,
                               train_tiny)
 from baku.config import ConfigError, apply_overrides, preset
 from baku.models.arch import make_model, param_counts
@@ -127,27 +127,16 @@ def test_loss_falls_and_policy_ensembles(run, data):
 
 
 def test_resume_is_exact(data, tmp_path):
-    from baku.config import from_dict
-    from baku.train.checkpoint import read_meta
-    from baku.train.loop import train
-
-    straight = train_tiny("mtact", data, tmp_path, "s", 6)
-    paused = train_tiny("mtact", data, tmp_path, "p", 6, max_steps=3)
-    train(from_dict(read_meta(paused)["config"]), resume=paused)
-    assert_same_weights(straight, paused)
+    assert_resume_is_exact("mtact", data, tmp_path)
 
 
 def test_served_and_driven_by_the_client(run, data):
     from baku_client import PolicyClient
 
-    from baku.data.store import EpisodeStore
-    from baku.serve.process import ServerProcess
-
-    ep = EpisodeStore(data).episode(0)
-    with ServerProcess(run) as srv, PolicyClient(srv.url, timeout=30) as c:
+    server, obs = serve_episode(run, data)
+    with server as srv, PolicyClient(srv.url, timeout=30) as c:
         assert c.metadata["chunk"] == 4
-        out = c.infer({"images": {"front": ep.images["front"][0]}, "proprio": ep.proprio[0],
-                       "instruction": ep.instruction}, return_chunk=True)
+        out = c.infer(obs[0], return_chunk=True)
         assert out["action"].shape == (2,) and np.asarray(out["chunk"]).shape == (4, 2)
 
 
@@ -168,12 +157,7 @@ def authors_mtact_count(cams_proprio: int, action: int, chunk: int) -> dict[str,
 
 
 def test_parameter_count_beside_the_authors():
-    from baku.models.baku import ModelSpec
-
-    spec = ModelSpec(cameras=["agentview", "eye_in_hand"], action_dim=7, proprio_dim=9, image_size=128,
-                     instructions=["x"])
-    stats = {k: {"min": [-1.0] * d, "max": [1.0] * d, "mean": [0.0] * d, "std": [1.0] * d}
-             for k, d in (("actions", 7), ("proprio", 9))}
+    spec, stats = libero_spec()
     model = make_model(preset("mtact-libero"), spec, stats)
     theirs = authors_mtact_count(9, 7, 10)
     assert 50e6 < theirs["total"] < 53e6  # "about 50M" (reference section 5.2)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from baselines_common import (assert_same_weights, losses, mode_overrides, random_batch, spec_and_stats, tiny_cfg,
+from baselines_common import (assert_resume_is_exact, libero_spec, losses, serve_episode, mode_overrides, random_batch, spec_and_stats, tiny_cfg,
                               train_tiny)
 from baku.config import ConfigError, apply_overrides, preset
 from baku.models.action_bins import ActionBins
@@ -97,28 +97,17 @@ def test_loss_falls_and_checkpoint_holds_the_bins(run, data):
 
 
 def test_resume_is_exact(data, tmp_path):
-    straight = train_tiny("rt1", data, tmp_path, "s", 6)
-    paused = train_tiny("rt1", data, tmp_path, "p", 6, max_steps=3)
-    from baku.config import from_dict
-    from baku.train.checkpoint import read_meta
-    from baku.train.loop import train
-
-    train(from_dict(read_meta(paused)["config"]), resume=paused)
-    assert_same_weights(straight, paused)
+    assert_resume_is_exact("rt1", data, tmp_path)
 
 
 def test_served_and_driven_by_the_client(run, data):
     from baku_client import PolicyClient
 
-    from baku.data.store import EpisodeStore
-    from baku.serve.process import ServerProcess
-
-    ep = EpisodeStore(data).episode(0)
-    with ServerProcess(run) as srv, PolicyClient(srv.url, timeout=30) as c:
+    server, obs = serve_episode(run, data)
+    with server as srv, PolicyClient(srv.url, timeout=30) as c:
         assert c.metadata["chunk"] == 1 and c.metadata["history"] == 2
-        for t in range(3):
-            out = c.infer({"images": {"front": ep.images["front"][t]}, "proprio": ep.proprio[t],
-                           "instruction": ep.instruction})
+        for o in obs:
+            out = c.infer(o)
             a = out["action"]
             assert a.shape[-1] == 2 and np.isfinite(a).all()
 
