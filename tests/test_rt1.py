@@ -154,3 +154,13 @@ def test_bad_input_names_the_option(tmp_path):
         apply_overrides(preset("rt1-metaworld"), ["model.head=gmm"])
     with pytest.raises(ConfigError, match="model.arch"):
         apply_overrides(preset("metaworld"), ["model.arch=rt2"])
+
+
+def test_info_prints_the_architecture_and_its_counts(run, capsys):
+    from baku.cli import main as cli
+
+    assert cli(["info", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert "model.arch rt1" in out and "baseline RT-1" in out
+    line = next(s for s in out.splitlines() if s.strip().startswith("parameters:"))
+    assert "token_learner" in line and "head" in line and "total" in line

@@ -55,15 +55,18 @@ def run(args) -> int:
 
     cfg, spec = meta["config"], meta["spec"]
     print(f"checkpoint {meta['path']}  (step {meta['step']})")
-    print(f"  suite {cfg['suite']}, preset {cfg['preset']}, head {cfg['model']['head']}, trunk {cfg['model']['trunk']}"
+    from baku.models.arch import NAMES, arch_of, param_counts
+
+    arch = arch_of(cfg)
+    what = (f"head {cfg['model']['head']}, trunk {cfg['model']['trunk']}" if arch == "baku" else
+            f"baseline {NAMES[arch]} (docs/baselines.md)")
+    print(f"  model.arch {arch}, suite {cfg['suite']}, preset {cfg['preset']}, {what}"
           f", history {cfg['data']['history']}, chunk {cfg['data']['chunk']}")
     print(f"  cameras {spec['cameras']} at {spec['image_size']}px, proprio {spec['proprio_dim']}, "
           f"state {spec['state_dim']}, action {spec['action_dim']}")
     print(f"  instructions: {len(spec['instructions'])}")
     for s in spec["instructions"][:10]:
         print(f"    - {s}")
-    from baku.models.baku import param_counts
-
     pol = Policy.from_checkpoint(path)
     counts = param_counts(pol.model)
     print("  parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items() if v))
