@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from baku.config import Config, apply_overrides, model_size_overrides, to_dict
+from baku.config import ARCH_OVERRIDES, Config, apply_overrides, model_size_overrides, to_dict
 
 SUITE_COLUMN = {"libero": 0, "metaworld": 1, "dmc": 2}
 
@@ -67,6 +67,10 @@ GROUPS: dict[str, list[Row]] = {
                  Row("cosine, 200-step warm-up, lr 3e-4",
                      ["train.schedule=cosine", "train.warmup_steps=200", "train.lr=3e-4"], NONE3)],
     "ema": [Row("no EMA (paper)", [], NONE3), Row("EMA 0.999", ["train.ema=0.999"], NONE3)],
+    # The paper's Table 1: BAKU against its baselines on the same data (baku compare adds per-task rows and
+    # parameter counts; docs/baselines.md). The paper's real-robot column is not a suite here.
+    "baselines": [Row("BAKU", [], (0.90, 0.79, 0.70)), Row("RT-1", ARCH_OVERRIDES["rt1"], (0.16, 0.65, 0.66)),
+                  Row("MT-ACT", ARCH_OVERRIDES["mtact"], (0.54, 0.13, 0.59))],
     "inference": [Row("temporal ensembling, m = 0.01 (paper)", [], NONE3, eval={"ensemble": "exp"}),
                   Row("open-loop chunks", [], NONE3, eval={"ensemble": "open_loop"}),
                   Row("first action only", [], NONE3, eval={"ensemble": "first"})],
@@ -81,8 +85,11 @@ def rows(group: str) -> list[Row]:
     return GROUPS[group]
 
 
-def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print) -> dict:
-    """Train + evaluate every row of ``group`` from ``base``; writes ``out/ablation_<group>.{json,md}``."""
+def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print,
+              group_rows: list[Row] | None = None) -> dict:
+    """Train + evaluate every row of ``group`` from ``base``; writes ``out/ablation_<group>.{json,md}``.
+    ``group_rows``: the group's rows with extra overrides (``baku compare --set``); default ``rows(group)``."""
+    group_rows = group_rows or rows(group)
     from baku.train.checkpoint import trained_steps
     from baku.train.loop import train
 
@@ -93,10 +100,10 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print) -> 
     results = {"group": group, "suite": base.suite, "steps": base.train.steps, "dataset": base.data.path,
                "rows": []}
     trained: dict[str, tuple[Path, float]] = {}  # training config -> (run, train seconds) of this group
-    for i, row in enumerate(rows(group)):
+    for i, row in enumerate(group_rows):
         cfg = copy.deepcopy(base)  # a fresh copy per row
         apply_overrides(cfg, [*row.overrides, f"train.out_dir={out}", f"train.run_name={group}-{i}"])
-        log(f"[ablate {group}] row {i + 1}/{len(rows(group))}: {row.label} "
+        log(f"[ablate {group}] row {i + 1}/{len(group_rows)}: {row.label} "
             f"{row.overrides or '(base)'}{f' eval {row.eval}' if row.eval else ''}")
         key = json.dumps({**to_dict(cfg), "train": {**to_dict(cfg)["train"], "run_name": ""}}, sort_keys=True)
         run_dir = out / f"{group}-{i}"
