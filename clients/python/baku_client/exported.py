@@ -114,6 +114,7 @@ class ExportedNetwork:
         if not path.is_file():
             raise ExportError(f"{self.folder}: {md['model_file']} is missing")
         data = path.read_bytes()
+        self.model_bytes = len(data)
         if hashlib.sha256(data).hexdigest() != md["model_sha256"]:
             raise ExportError(f"{path}: sha256 does not match the metadata's model_sha256 (a truncated, corrupt or "
                               f"replaced file; {len(data)} bytes): re-export it")

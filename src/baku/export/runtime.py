@@ -14,6 +14,8 @@ The graph runs no text encoder, so an ONNX policy accepts only the instructions 
 from __future__ import annotations
 
 import json
+import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -23,6 +25,7 @@ import baku.serve.protocol  # noqa: F401  (makes baku_client importable from a s
 from baku_client.exported import META_NAME, ExportedNetwork, ExportError, InputError, RuntimeMissing  # noqa: F401
 
 RUNTIMES = ("torch", "onnx")
+TEMP_PREFIX = "baku-onnx-"
 INSTALL = "pip install 'baku[onnx]'  (onnx, onnxruntime, onnxscript)"
 
 
@@ -60,9 +63,14 @@ def _matches(folder: Path, meta: dict) -> bool:
             and md.get("weights_sha256") == weights_hash(meta.get("path")))
 
 
-def ensure_export(model, meta: dict, export_dir=None, deterministic: bool = False, log=print) -> Path:
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def ensure_export(model, meta: dict, export_dir=None, deterministic: bool = False, log=_stderr) -> Path:
     """An export folder of this checkpoint: ``export_dir`` if it already holds one of the same weights and
-    config, else a new export there (or in a temporary folder when export_dir is None)."""
+    config, else a new export there (or in a temporary folder when export_dir is None: the caller removes
+    it once loaded, see ``drop_temporary``)."""
     from baku.export.onnx_export import export_onnx
 
     if export_dir is not None:
@@ -74,11 +82,17 @@ def ensure_export(model, meta: dict, export_dir=None, deterministic: bool = Fals
                                      "weights_sha256 differ); give an empty or new --export-dir")
         out = d
     else:
-        out = Path(tempfile.mkdtemp(prefix="baku-onnx-")) / "export"
+        out = Path(tempfile.mkdtemp(prefix=TEMP_PREFIX)) / "export"
     try:
         return export_onnx(model, meta, out, deterministic=deterministic, log=log)
     except ExportError as e:
         raise RuntimeUnavailable(f"--runtime onnx: {e}") from None
+
+
+def drop_temporary(folder: Path) -> None:
+    """Remove an export ``ensure_export`` made in a temporary folder (ONNX Runtime holds the graph in memory)."""
+    if folder.parent.name.startswith(TEMP_PREFIX) and folder.parent.parent == Path(tempfile.gettempdir()):
+        shutil.rmtree(folder.parent, ignore_errors=True)
 
 
 class OnnxBackend:
