@@ -81,7 +81,12 @@ class Policy:
         if runtime == "onnx":
             from baku.export.runtime import OnnxBackend, ensure_export
 
-            backend = OnnxBackend(ensure_export(model, meta, export_dir, deterministic=deterministic), threads)
+            from baku.export.runtime import drop_temporary
+
+            folder = ensure_export(model, meta, export_dir, deterministic=deterministic)
+            backend = OnnxBackend(folder, threads)
+            if export_dir is None:
+                drop_temporary(folder)
             backend.check_against(model)
             kw["backend"] = backend
         return cls(model, meta, device=device, **kw)
