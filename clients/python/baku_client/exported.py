@@ -148,6 +148,8 @@ class ExportedNetwork:
                 raise ExportError(f"{where}: input {name!r} is {node.type} in the graph, metadata says "
                                   f"{spec and spec['dtype']}")
         self.input_names = list(graph)
+        self._want = want  # for check_inputs, per call
+        self._dtypes = {s["name"]: np.dtype(s["dtype"]) for s in md["inputs"]}
         outs = self.session.get_outputs()
         if len(outs) != 1:
             raise ExportError(f"{where}: the graph has {len(outs)} outputs, expected one ('actions')")
@@ -168,14 +170,13 @@ class ExportedNetwork:
 
     def check_inputs(self, inputs: dict[str, np.ndarray]) -> int:
         """The batch size N of graph inputs, after checking names, dtypes and shapes (InputError names the key)."""
-        want, n = expected_inputs(self.meta), None
-        for name, shape in want.items():
+        n = None
+        for name, shape in self._want.items():
             if name not in inputs:
                 raise InputError(f"input {name!r} is missing (shape {shape})")
             x = inputs[name]
-            spec = {s["name"]: s for s in self.meta["inputs"]}[name]
-            if x.dtype != np.dtype(spec["dtype"]):
-                raise InputError(f"input {name!r} must be {spec['dtype']}, got {x.dtype}")
+            if x.dtype != self._dtypes[name]:
+                raise InputError(f"input {name!r} must be {self._dtypes[name]}, got {x.dtype}")
             if x.ndim != len(shape) or any(isinstance(w, int) and w != g for w, g in zip(shape[1:], x.shape[1:])):
                 raise InputError(f"input {name!r} has shape {list(x.shape)}, the export takes {shape}")
             n = len(x) if n is None else n
