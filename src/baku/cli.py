@@ -8,8 +8,8 @@ import argparse
 import importlib
 import sys
 
-COMMANDS = ["train", "info", "act", "synth", "collect", "eval", "serve", "record", "ablate", "demo", "import_data",
-            "export_data", "experts"]
+COMMANDS = ["train", "info", "act", "synth", "collect", "eval", "serve", "record", "ablate", "compare", "demo",
+            "import_data", "export_data", "experts"]
 
 
 class UserError(Exception):

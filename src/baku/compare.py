@@ -1,0 +1,90 @@
+"""``baku compare``: the paper's Table 1 rebuilt on one dataset — BAKU, RT-1 and MT-ACT trained with the same
+steps, batch and seed, evaluated on the same seeds, side by side with the paper's numbers.
+
+The runs are ``baku ablate baselines`` (``baku.ablate.run_group``: one run per method, re-running resumes
+unfinished runs and reuses finished runs and evaluations); this adds what a comparison needs beside the
+success column: per-task rows, each method's parameter count, training steps and time. Writes
+``compare.json`` and ``compare.md`` into the output folder.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+from baku.ablate import GROUPS, SUITE_COLUMN, Row, run_group
+from baku.config import Config
+
+GROUP = "baselines"
+ARCH_OF_LABEL = {"BAKU": "baku", "RT-1": "rt1", "MT-ACT": "mtact"}
+
+
+def rows_with(extra: dict[str, list[str]] | None) -> list[Row]:
+    """The group's rows, each with the overrides given for its architecture appended (``--set rt1:key=value``)."""
+    extra = extra or {}
+    return [replace(r, overrides=r.overrides + list(extra.get(ARCH_OF_LABEL[r.label], []))) for r in GROUPS[GROUP]]
+
+
+def _params(run: str) -> int:
+    from baku.models.arch import param_counts
+    from baku.policy import Policy
+
+    return int(param_counts(Policy.from_checkpoint(run).model)["total"])
+
+
+def run_compare(base: Config, out: Path, eval_kw: dict | None, extra: dict[str, list[str]] | None = None,
+                log=print) -> dict:
+    """Train (or resume) and evaluate the three methods; returns and writes the comparison."""
+    from baku.train.checkpoint import trained_steps
+
+    out = Path(out)
+    res = run_group(GROUP, base, out, eval_kw, log=log, group_rows=rows_with(extra))
+    methods = []
+    for row in res["rows"]:
+        m = {"method": row["label"], "arch": ARCH_OF_LABEL[row["label"]], "overrides": row["overrides"],
+             "run": row["run"], "steps": trained_steps(row["run"]), "train_s": row["train_s"],
+             "params": _params(row["run"]), "paper": row["paper"]}
+        if "success" in row:
+            ev = json.loads((Path(f"{row['run']}-eval") / "results.json").read_text())
+            m.update({"success": row["success"], "ci95": row["ci95"], "episodes": row["episodes"],
+                      "metric": ev.get("metric", "success"),
+                      "tasks": {t: {"rate": r["rate"], "ci95": r["ci95"], "episodes": r["episodes"]}
+                                for t, r in ev["tasks"].items()}})
+        methods.append(m)
+    result = {"suite": base.suite, "paper_column": {0: "LIBERO-90", 1: "Meta-World", 2: "DMC"}.get(
+              SUITE_COLUMN.get(base.suite)), "dataset": base.data.path, "steps": base.train.steps,
+              "batch_size": base.train.batch_size, "seed": base.train.seed, "methods": methods}
+    (out / "compare.json").write_text(json.dumps(result, indent=2))
+    (out / "compare.md").write_text(markdown(result))
+    return result
+
+
+def _duration(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
+
+
+def _cell(v: dict | None) -> str:
+    return "—" if v is None else f"{v['rate']:.2f} [{v['ci95'][0]:.2f}, {v['ci95'][1]:.2f}]"
+
+
+def markdown(r: dict) -> str:
+    col = r["paper_column"] or "no paper column for this suite"
+    lines = [f"BAKU vs. RT-1 vs. MT-ACT on {r['suite']} (dataset `{r['dataset']}`): {r['steps']} steps, batch "
+             f"{r['batch_size']}, seed {r['seed']} for every method, evaluated on the same seeds; paper: Table 1, "
+             f"{col}. 95% Wilson intervals.", "",
+             "| method | ours (95% CI) | paper | parameters | steps | train time |", "|---|---|---|---|---|---|"]
+    for m in r["methods"]:
+        ours = _cell({"rate": m["success"], "ci95": m["ci95"]}) if "success" in m else "not evaluated"
+        paper = "—" if m["paper"] is None else f"{m['paper']:.2f}"
+        lines.append(f"| {m['method']} | {ours} | {paper} | {m['params'] / 1e6:.2f}M | {m['steps']} | "
+                     f"{_duration(m['train_s'])} |")
+    tasks = list(dict.fromkeys(t for m in r["methods"] for t in m.get("tasks", {})))
+    if tasks:
+        lines += ["", "Per task:", "", "| task | " + " | ".join(m["method"] for m in r["methods"]) + " |",
+                  "|---|" + "---|" * len(r["methods"])]
+        for t in tasks:
+            lines.append(f"| {t} | " + " | ".join(_cell(m.get("tasks", {}).get(t)) for m in r["methods"]) + " |")
+    lines += ["", "Each method's settings are the authors' (docs/baselines.md); overrides per method:", ""]
+    lines += [f"- {m['method']}: {' '.join(m['overrides']) or '(the preset)'}" for m in r["methods"]]
+    return "\n".join(lines) + "\n"
