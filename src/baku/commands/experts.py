@@ -24,6 +24,7 @@ def add_parser(sub) -> None:
     p.add_argument("--hidden", type=int, default=256, help="MLP width of actor and critics")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--update-every", type=int, default=1, help="policy steps per update (2 halves the compute)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -55,9 +56,9 @@ def run(args: argparse.Namespace) -> int:
         cfg = ExpertConfig(tasks=args.tasks, out=args.out, budget=args.budget, budgets=parse_budgets(args.budgets),
                            jobs=args.jobs, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                            seed_steps=args.seed_steps, hidden=args.hidden, batch=args.batch, lr=args.lr,
-                           seed=args.seed, progress=not args.no_progress)
-        if min(cfg.eval_every, cfg.eval_episodes, cfg.jobs, cfg.hidden, cfg.batch) < 1:
-            raise UserError("--eval-every, --eval-episodes, --jobs, --hidden and --batch must be >= 1")
+                           seed=args.seed, progress=not args.no_progress, update_every=args.update_every)
+        if min(cfg.eval_every, cfg.eval_episodes, cfg.jobs, cfg.hidden, cfg.batch, cfg.update_every) < 1:
+            raise UserError("--eval-every, --eval-episodes, --jobs, --hidden, --batch and --update-every must be >= 1")
         results = train_experts(cfg)
     except SuiteError as e:
         raise UserError(str(e)) from None

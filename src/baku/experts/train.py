@@ -61,6 +61,8 @@ class ExpertConfig:
     nstep: int = 3
     std_steps: int = 0
     """Policy steps of the exploration-std decay (0 = a quarter of the budget's policy steps)."""
+    update_every: int = 1
+    """Policy steps per update (1: DrQ-v2's one update per policy step; 2 halves the compute)."""
     progress: bool = True
 
     def budget_for(self, task: str) -> int:
@@ -152,7 +154,7 @@ def train_task(cfg: ExpertConfig, task: str, position: int = 0) -> dict:
                 _, _, info = env.step(a)
                 s2 = env.true_state
                 replay.add(s, a, info["reward"], s2, last=info["last"] or t == HORIZON - 1)
-                if state["env_steps"] >= cfg.seed_steps:
+                if state["env_steps"] >= cfg.seed_steps and step % cfg.update_every == 0:
                     losses = agent.update(replay.sample(acfg.batch, rng), step)
                 state["env_steps"] += ACTION_REPEAT
                 s = s2

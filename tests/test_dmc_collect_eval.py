@@ -1,0 +1,174 @@
+"""DMC end to end at toy scale: experts -> baku collect dmc (store, reload, resume) -> mixed-width training ->
+baku eval's normalized-return report; mixed widths that cannot be told apart fail before training."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("dm_control")
+
+from baku.data.store import DatasetError, DatasetWriter, Episode, EpisodeStore  # noqa: E402
+from baku.suites.base import DEMO_SEEDS, EVAL_SEEDS  # noqa: E402
+from baku.suites.collect import CollectConfig, collect  # noqa: E402
+
+TASKS = "cartpole_balance,reacher_easy"  # state widths 5 / 6, action widths 1 / 2
+SMALL_MODEL = ["model.n_layer=1", "model.hidden_dim=32", "model.repr_dim=32", "model.head_hidden=32",
+               "train.batch_size=8", "train.progress=false", "train.log_every=5"]
+
+
+@pytest.fixture(scope="module")
+def experts(tmp_path_factory):
+    """Barely trained experts (1000 env steps, random actions + one evaluation): enough to act."""
+    from baku.experts.train import ExpertConfig, train_experts
+
+    out = tmp_path_factory.mktemp("experts")
+    train_experts(ExpertConfig(tasks=TASKS, out=str(out), budget=1000, seed_steps=1000, eval_every=1000,
+                               eval_episodes=1, hidden=16, batch=16, progress=False))
+    return out
+
+
+@pytest.fixture(scope="module")
+def dataset(experts, tmp_path_factory):
+    out = tmp_path_factory.mktemp("dmc") / "demos"
+    summary = collect(CollectConfig(suite="dmc", tasks=TASKS, demos=2, out=str(out), images=False,
+                                    experts=str(experts)), progress=False)
+    return out, summary
+
+
+def test_collect_records_states_actions_rewards_seeds(dataset):
+    out, summary = dataset
+    ds = EpisodeStore(out)
+    assert len(ds) == 4 and ds.tasks == ["cartpole_balance", "reacher_easy"]
+    assert ds.instructions == ["cartpole balance", "reacher easy"]
+    assert ds.keys["state"]["shape"] == [78] and ds.keys["actions"]["shape"] == [12]
+    assert ds.keys["rewards"]["shape"] == [1] and "proprio" not in ds.keys and ds.cameras == []
+    assert ds.info["suite"] == "dmc" and "RL experts" in ds.info["source"]
+    for i, e in enumerate(ds.episodes):
+        ep = ds.episode(i)
+        s_dim, a_dim = (5, 1) if e["task"] == "cartpole_balance" else (6, 2)
+        assert (e["meta"]["state_dim"], e["meta"]["action_dim"]) == (s_dim, a_dim)
+        assert e["length"] == 500  # the full horizon, no success rule
+        assert not ep.state[:, s_dim:].any() and not ep.actions[:, a_dim:].any() and ep.state[:, :s_dim].any()
+        assert e["meta"]["return"] == pytest.approx(float(ep.rewards.sum()), rel=1e-5)
+        assert e["meta"]["seed"] in DEMO_SEEDS and e["meta"]["seed"] not in EVAL_SEEDS
+    assert [e["meta"]["seed"] for e in ds.episodes if e["task"] == "reacher_easy"] == [0, 1]
+    for t in ("cartpole_balance", "reacher_easy"):
+        rets = [e["meta"]["return"] for e in ds.episodes if e["task"] == t]
+        assert summary["expert"][t]["mean_return"] == pytest.approx(np.mean(rets))
+        assert ds.info["expert"][t]["mean_return"] == pytest.approx(np.mean(rets))
+
+
+def test_collect_replays_the_expert_exactly(dataset, experts):
+    """The stored actions are the expert's on the stored states (padded), from the recorded seed."""
+    from baku.experts.train import load_expert
+    from baku.suites import get_suite
+
+    out, _ = dataset
+    ds = EpisodeStore(out)
+    e = next(i for i, x in enumerate(ds.episodes) if x["task"] == "reacher_easy")
+    ep = ds.episode(e)
+    expert = load_expert(experts, "reacher_easy")
+    np.testing.assert_allclose(ep.actions[:50, :2], np.stack([expert(s[:6]) for s in ep.state[:50]]), atol=1e-6)
+    env = get_suite("dmc").make_env("reacher_easy")
+    np.testing.assert_array_equal(env.reset(ds.episodes[e]["meta"]["seed"])["state"], ep.state[0])
+
+
+def test_collect_resumes_with_the_next_seed(dataset, experts, tmp_path):
+    import shutil
+
+    out, _ = dataset
+    copy = tmp_path / "demos"
+    shutil.copytree(out, copy)
+    collect(CollectConfig(suite="dmc", tasks="reacher_easy", demos=3, out=str(copy), images=False,
+                          experts=str(experts)), progress=False)
+    ds = EpisodeStore(copy)
+    assert len(ds) == 5
+    assert [e["meta"]["seed"] for e in ds.episodes if e["task"] == "reacher_easy"] == [0, 1, 2]
+
+
+def test_missing_expert_fails_before_writing(tmp_path, experts):
+    with pytest.raises(FileNotFoundError, match="baku experts dmc --tasks walker_walk"):
+        collect(CollectConfig(suite="dmc", tasks="walker_walk", demos=1, out=str(tmp_path / "d"), images=False,
+                              experts=str(experts)), progress=False)
+    assert not (tmp_path / "d.partial" / "index.json").exists()
+
+
+@pytest.fixture(scope="module")
+def run(dataset, tmp_path_factory):
+    """The dmc preset (chunk 3, state obs) on two tasks of different widths, a few steps."""
+    from baku.config import apply_overrides, preset
+    from baku.train.loop import train
+
+    out = tmp_path_factory.mktemp("runs")
+    cfg = apply_overrides(preset("dmc"), [f"data.path={dataset[0]}", f"train.out_dir={out}", "train.run_name=dmc",
+                                          "train.steps=20", "train.save_every=20", *SMALL_MODEL])
+    return train(cfg)
+
+
+def test_mixed_widths_train(run):
+    rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines() if x.strip()]
+    losses = [r["loss"] for r in rows if "loss" in r]
+    assert losses and all(np.isfinite(losses))
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["data"]["chunk"] == 3 and cfg["data"]["obs"] == "state"
+
+
+def test_eval_reports_normalized_return(run, tmp_path):
+    from baku.eval.runner import evaluate_checkpoint
+    from baku.train.checkpoint import resolve
+
+    res = evaluate_checkpoint(resolve(run), tasks="reacher_easy", episodes=2, out=tmp_path / "eval", workers=0,
+                              horizon=20, progress=False)
+    assert res["metric"] == "normalized_return" and list(res["tasks"]) == ["reacher_easy"]
+    t = res["tasks"]["reacher_easy"]
+    rows = t["episodes_detail"]
+    assert len(rows) == 2 and all(r["length"] == 20 for r in rows)
+    assert [r["seed"] for r in rows] == [EVAL_SEEDS[0], EVAL_SEEDS[1]]
+    assert t["rate"] == pytest.approx(np.mean([r["return"] for r in rows]) / 1000)
+    assert t["ci95"][0] <= t["rate"] <= t["ci95"][1] and t["successes"] is None
+    assert res["mean"]["rate"] == pytest.approx(t["rate"])
+    md = (tmp_path / "eval" / "results.md").read_text()
+    assert "normalized return" in md and "| reacher_easy | reacher easy |" in md
+    assert (tmp_path / "eval" / "success.png").stat().st_size > 1000
+    saved = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert saved["tasks"]["reacher_easy"]["mean_return"] == pytest.approx(t["mean_return"])
+
+
+def test_t_interval():
+    from baku.eval.stats import summarize_returns, t975
+
+    r = summarize_returns([200.0, 400.0, 600.0])
+    # mean 0.4, sd 0.2, t(2) = 4.303: half-width 4.303 * 0.2 / sqrt(3)
+    assert r["rate"] == pytest.approx(0.4)
+    assert r["ci95"] == pytest.approx([0.0, 0.4 + 4.303 * 0.2 / 3 ** 0.5])
+    assert t975(1000) == pytest.approx(1.9623, abs=1e-3) and t975(31) == pytest.approx(2.0395, abs=1e-3)
+
+
+def _write(path, metas, instr=("cartpole balance", "reacher easy")):
+    w = DatasetWriter(path, meta={"suite": "dmc"})
+    for k, m in enumerate(metas):
+        s = np.zeros((10, 78), np.float32)
+        s[:, :5] = 1.0
+        w.add(Episode(actions=np.zeros((10, 12), np.float32), state=s, instruction=instr[k % len(instr)],
+                      task=["cartpole_balance", "reacher_easy"][k % 2], meta=m))
+    return w.close()
+
+
+def test_widths_that_cannot_be_told_apart_fail(tmp_path):
+    from baku.data.checks import check_store
+
+    ok = _write(tmp_path / "ok", [{"state_dim": 5, "action_dim": 1}, {"state_dim": 6, "action_dim": 2}])
+    check_store(EpisodeStore(ok), ["state"])
+    bad = _write(tmp_path / "none", [{"state_dim": 5, "action_dim": 1}, {}])
+    with pytest.raises(DatasetError, match="episode 1 .*records no true state_dim"):
+        check_store(EpisodeStore(bad), ["state"])
+    shared = _write(tmp_path / "shared", [{"state_dim": 5, "action_dim": 1}, {"state_dim": 6, "action_dim": 2}],
+                    instr=("balance",))
+    with pytest.raises(DatasetError, match="instruction 'balance' also names task cartpole_balance"):
+        check_store(EpisodeStore(shared), ["state"])
+    wrong = _write(tmp_path / "wrong", [{"state_dim": 4, "action_dim": 1}])
+    with pytest.raises(DatasetError, match="not zero past its recorded width 4"):
+        check_store(EpisodeStore(wrong), ["state"])
