@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${BAKU_VENV:-.venv}
 PY=${PYTHON:-python3}
-EXTRAS=${BAKU_EXTRAS:-metaworld,libero,lerobot,onnx,dev}
+EXTRAS=${BAKU_EXTRAS:-metaworld,libero,lerobot,onnx,dmc,dev}
 mkdir -p .cache/mesa  # Mesa's shader cache (the Makefile points MESA_SHADER_CACHE_DIR here)
 
 need_apt=()
