@@ -71,7 +71,7 @@ def train_config(dc: DemoConfig, data: Path, out: Path):
 
 def run_demo(dc: DemoConfig) -> dict:
     """Run every stage; returns the summary (also written to ``<out>/report/summary.json``)."""
-    from baku.eval.report import training_curve, write_report
+    from baku.eval.report import success_curve, training_curve, write_report
     from baku.eval.runner import EvalConfig, evaluate_policy
     from baku.policy import Policy
     from baku.suites.collect import CollectConfig, collect
@@ -105,6 +105,7 @@ def run_demo(dc: DemoConfig) -> dict:
     files = write_report(results, report)
     (report / "config.json").write_text((run_dir / "config.json").read_text())
     curve = training_curve(run_dir / "log.jsonl", report / "training_curve.png")
+    learning = success_curve(run_dir / "log.jsonl", report / "success_vs_minutes.png")  # with train.eval_every
     wall = time.perf_counter() - t_all
     summary = {"report": str(report), "run": str(run_dir), "dataset": str(data), "tasks": results["tasks"] and
                list(results["tasks"]), "demos_per_task": dc.demos, "train_steps": trained_steps(run_dir),
@@ -113,7 +114,8 @@ def run_demo(dc: DemoConfig) -> dict:
                "by_rule": {k: {"rate": v["rate"], "ci95": v["ci95"]} for k, v in results["by_rule"].items()},
                "per_task": {t: r["rate"] for t, r in results["tasks"].items()}, "timings_s": timings,
                "wall_s": wall, "expert_success": {t: s["success_rate"] for t, s in collected["expert"].items()},
-               "files": {**files, "training_curve": curve, "config": str(report / "config.json")},
+               "files": {**files, "training_curve": curve, "success_vs_minutes": learning,
+                         "config": str(report / "config.json")},
                "machine": f"{os.cpu_count()} CPUs", "torch_threads": cfg.train.threads or os.cpu_count()}
     (report / "summary.json").write_text(json.dumps(summary, indent=1))
     (report / "summary.md").write_text(_summary_md(summary, results))

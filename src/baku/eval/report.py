@@ -236,6 +236,49 @@ def training_curve(log_jsonl: str | os.PathLike, path: str | os.PathLike) -> str
     return str(path)
 
 
+def success_points(rows: list[dict]) -> dict[str, list[tuple[float, float]]]:
+    """{eval key: [(training minutes, success)]} from log rows; {} without training clock or evaluations."""
+    clock = sorted((r["step"], r["train_s"]) for r in rows if "train_s" in r and "step" in r)
+    evals = [r for r in rows if "eval_success" in r and "step" in r]
+    if not clock or not evals:
+        return {}
+    steps, secs = np.array([c[0] for c in clock], float), np.array([c[1] for c in clock], float)
+    return {key: sorted((float(np.interp(r["step"], steps, secs)) / 60, float(r[key])) for r in evals if key in r)
+            for key in ("eval_success", "eval_success_any", "eval_success_last")}
+
+
+def success_curve(log_jsonl: str | os.PathLike, path: str | os.PathLike) -> str | None:
+    """Evaluation success against training minutes from a run's ``log.jsonl`` (None without evaluations).
+
+    Evaluations are logged at their checkpoint's step; the training clock (``train_s``, logged with
+    every training row and continued across resumes) at that step gives the minute, so a user sees
+    when more training stops paying.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in Path(log_jsonl).read_text().splitlines() if line.strip()]
+    curves = success_points(rows)
+    if not curves:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for key, style, label in (("eval_success", "o-", "success"), ("eval_success_any", "s--", "success (any)"),
+                              ("eval_success_last", "^--", "success (last)")):
+        if curves.get(key):
+            ax.plot(*zip(*curves[key]), style, label=label)
+    ax.set_xlabel("training minutes")
+    ax.set_ylabel("evaluation success")
+    ax.set_ylim(0, 1.05)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title("success against training time")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
 def write_report(results: dict, out: str | os.PathLike) -> dict[str, str]:
     """Write results.json / results.md / success.png into ``out``; returns their paths."""
     out = Path(out)

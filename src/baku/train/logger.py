@@ -20,6 +20,18 @@ class RunLogger:
         except ImportError:  # tensorboard is a dependency, but logging must never stop training
             self.tb = None
 
+    def last(self, key: str, default: float = 0.0) -> float:
+        """The latest logged value of ``key`` (a resumed run continues its training clock from it)."""
+        if not self.enabled:
+            return default
+        value = default
+        for line in (Path(self.file.name).read_text().splitlines()):
+            try:
+                value = json.loads(line).get(key, value)
+            except ValueError:  # a line cut by a crash
+                continue
+        return value
+
     def log(self, step: int, values: dict) -> None:
         if not self.enabled:
             return

@@ -183,6 +183,8 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
         stream = BatchStream(built.train_sampler, start, stop, t.batch_size, rank, world, cfg.data.num_workers,
                              cfg.data.prefetch, pin=device.type == "cuda")
     logger = RunLogger(run_dir, enabled=rank == 0)
+    # Training wall clock, continued across resumes: learning curves plot success against it.
+    clock0, t_clock = (logger.last("train_s", 0.0) if resuming else 0.0), time.perf_counter()
     bar = None
     if rank == 0 and t.progress and stop > start:
         from tqdm import tqdm
@@ -226,7 +228,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
                 wait = stream.wait_s - acc["wait"]
                 row = {"loss": acc["loss"] / acc["n"], "lr": sched.get_last_lr()[0], "grad_norm": acc["gn"] / acc["n"],
                        "samples_per_s": acc["n"] * t.batch_size / dt, "data_wait_s": wait, "compute_s": dt - wait,
-                       "data_wait_frac": wait / dt}
+                       "data_wait_frac": wait / dt, "train_s": round(clock0 + time.perf_counter() - t_clock, 2)}
                 row.update({k: float(v) for k, v in out.items() if k != "loss" and torch.is_tensor(v) and v.numel() == 1})
                 if val_due:
                     row["val_loss"] = _validate(model, built.val_sampler, cfg, device, autocast)
@@ -249,6 +251,10 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
             if stop > start and stop % t.eval_every == 0 and bg.maybe_start(stop, ckpt.resolve(run_dir)):
                 print(f"evaluating step {stop} in the simulator ({run_dir / 'evals'})", flush=True)
                 _log_eval(logger, bg.poll(wait=True))
+        if rank == 0 and t.eval_every:
+            from baku.eval.report import success_curve
+
+            success_curve(run_dir / "log.jsonl", run_dir / "success_vs_minutes.png")
     finally:
         if bg is not None:
             bg.close()
