@@ -91,6 +91,23 @@ def assert_resume_is_exact(arch: str, data, tmp_path, steps: int = 6) -> None:
     assert_same_weights(straight, paused)
 
 
+def assert_bf16_run_trains(arch: str, data, tmp_path) -> None:
+    """The trainer's bf16 autocast with the fused encoder kernels (the default on this CPU): finite losses, and
+    the checkpoint acts."""
+    import math
+
+    from baku.policy import Policy
+
+    run = train_tiny(arch, data, tmp_path, "bf16", 3, ["train.precision=bf16", "train.fused_kernels=true",
+                                                       "train.log_every=1"])
+    assert all(math.isfinite(v) for v in losses(run).values()) and len(losses(run)) == 3
+    pol = Policy.from_checkpoint(run)
+    _, obs = serve_episode(run, data)
+    obs = {"images": {"front": obs[0]["images"]["front"][None]}, "proprio": obs[0]["proprio"][None],
+           "instruction": obs[0]["instruction"]}
+    assert np.isfinite(pol.act(obs)).all()
+
+
 def serve_episode(run, data):
     """(ServerProcess serving ``run``, the first episode of ``data``): with-block and observations for a client."""
     from baku.data.store import EpisodeStore

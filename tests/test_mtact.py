@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from baselines_common import (assert_resume_is_exact, libero_spec, losses, serve_episode, mode_overrides, random_batch, spec_and_stats, tiny_cfg,
-                              train_tiny)
+from baselines_common import (assert_bf16_run_trains, assert_resume_is_exact, libero_spec, losses, mode_overrides,
+                              random_batch, serve_episode, spec_and_stats, tiny_cfg, train_tiny)
 from baku.config import ConfigError, apply_overrides, preset
 from baku.models.arch import make_model, param_counts
 from baku.models.detr_vae import kl_divergence
@@ -124,6 +124,10 @@ def test_loss_falls_and_policy_ensembles(run, data):
         chunk = pol.last_chunk[0]
     # step 2 averages the chunks of steps 0, 1, 2: not the newest chunk's first action alone
     assert acts[-1].shape == (1, 2) and not np.allclose(acts[-1][0], chunk[0])
+
+
+def test_bf16_training(data, tmp_path):
+    assert_bf16_run_trains("mtact", data, tmp_path)
 
 
 def test_resume_is_exact(data, tmp_path):

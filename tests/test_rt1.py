@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from baselines_common import (assert_resume_is_exact, libero_spec, losses, serve_episode, mode_overrides, random_batch, spec_and_stats, tiny_cfg,
-                              train_tiny)
+from baselines_common import (assert_bf16_run_trains, assert_resume_is_exact, libero_spec, losses, mode_overrides,
+                              random_batch, serve_episode, spec_and_stats, tiny_cfg, train_tiny)
 from baku.config import ConfigError, apply_overrides, preset
 from baku.models.action_bins import ActionBins
 from baku.models.arch import make_model, param_counts
@@ -94,6 +94,10 @@ def test_loss_falls_and_checkpoint_holds_the_bins(run, data):
     obs = {"images": {"front": ep.images["front"][:1]}, "proprio": ep.proprio[:1], "instruction": ep.instruction}
     a = pol.act(obs)
     assert a.shape == (1, 2) and np.isfinite(a).all()
+
+
+def test_bf16_training(data, tmp_path):
+    assert_bf16_run_trains("rt1", data, tmp_path)
 
 
 def test_resume_is_exact(data, tmp_path):

@@ -127,12 +127,16 @@ class MTACTModel(BaselineModel):
         # The CVAE encoder has its own proprio projection (encoder_joint_proj), as ACT.
         joint = None if self.detr.encoder_joint_proj is None else self.detr.encoder_joint_proj(lowdim[:, -1])
         mu, logvar = self.detr.posterior(joint, target, ~mask)
-        z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)
+        z = mu + (0.5 * logvar).exp() * self.draw_eps(mu)  # the reparametrization trick
         pred = self.detr(tokens, pos, extra, z).float()  # [B, q, A]
         l1 = masked_mean((pred - target).abs().flatten(1), mask, self.spec.action_dim)
         kl = global_mean(kl_divergence(mu, logvar).sum(), torch.tensor(float(B), device=mu.device))
         loss = l1 + self.cfg.model.mtact_kl_weight * kl
         return {"loss": loss, "l1": l1.detach(), "kl": kl.detach()}
+
+    def draw_eps(self, mu: torch.Tensor) -> torch.Tensor:
+        """N(0, 1) noise of the latent's shape (a method, so tests can fix it)."""
+        return torch.randn_like(mu)
 
     @torch.no_grad()
     def predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
