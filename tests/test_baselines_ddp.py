@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import socket
-import time
 import traceback
 from pathlib import Path
 
@@ -79,19 +78,10 @@ def ddp_run(tmp_path_factory):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    ctx = mp.start_processes(_worker, args=(port, str(out)), nprocs=WORLD, join=False, start_method="spawn")
-    deadline = time.monotonic() + 300
-    try:
-        while not ctx.join(timeout=2):
-            if time.monotonic() > deadline:
-                raise TimeoutError("the 2-rank DDP run did not finish in 300 s")
+    try:  # mp.spawn joins and re-raises a worker's failure; each worker also writes its traceback
+        mp.spawn(_worker, args=(port, str(out)), nprocs=WORLD, join=True)
     except (mp.ProcessRaisedException, mp.ProcessExitedException):
-        errors = "\n".join(p.read_text() for p in sorted(out.glob("error-*.txt")))
-        raise AssertionError(f"DDP worker failed:\n{errors}") from None
-    finally:
-        for p in ctx.processes:
-            if p.is_alive():
-                p.terminate()
+        raise AssertionError("DDP worker failed:\n" + "\n".join(p.read_text() for p in sorted(out.glob("error-*"))))
     return out
 
 
