@@ -79,6 +79,14 @@ def test_evaluated_rows_have_the_paper_column_per_task_rows_and_intervals(tmp_pa
     assert "Meta-World" in md and "| drawer-close-v3 |" in md and "| MT-ACT |" in md
 
 
+def test_a_baseline_preset_as_the_base_is_refused(tmp_path):
+    from baku.compare import run_compare
+    from baku.config import ConfigError
+
+    with pytest.raises(ConfigError, match="model.arch=rt1: baku compare starts from BAKU's settings"):
+        run_compare(preset("rt1-metaworld"), tmp_path, None)
+
+
 def test_set_names_its_format():
     from baku.cli import UserError
     from baku.commands.compare import parse_sets

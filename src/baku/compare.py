@@ -14,7 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from baku.ablate import GROUPS, SUITE_COLUMN, Row, run_group
-from baku.config import Config
+from baku.config import Config, ConfigError
 
 GROUP = "baselines"
 ARCH_OF_LABEL = {"BAKU": "baku", "RT-1": "rt1", "MT-ACT": "mtact"}
@@ -38,6 +38,9 @@ def run_compare(base: Config, out: Path, eval_kw: dict | None, extra: dict[str, 
     """Train (or resume) and evaluate the three methods; returns and writes the comparison."""
     from baku.train.checkpoint import trained_steps
 
+    if base.model.arch != "baku":  # the BAKU row is the base config itself; each baseline adds its own settings
+        raise ConfigError(f"model.arch={base.model.arch}: baku compare starts from BAKU's settings (a suite preset "
+                          f"such as metaworld or libero, not {base.preset}); each baseline adds the authors' own")
     out = Path(out)
     res = run_group(GROUP, base, out, eval_kw, log=log, group_rows=rows_with(extra))
     methods = []
