@@ -168,3 +168,11 @@ def test_info_prints_the_architecture_and_its_counts(run, capsys):
     assert "model.arch rt1" in out and "baseline RT-1" in out
     line = next(s for s in out.splitlines() if s.strip().startswith("parameters:"))
     assert "token_learner" in line and "head" in line and "total" in line
+
+
+def test_fine_tuning_from_another_architecture_says_so(data, tmp_path):
+    from baku.serve.random_checkpoint import random_checkpoint
+
+    src = random_checkpoint(tmp_path / "baku", cameras=["front"], image_size=16, proprio_dim=2, action_dim=2)
+    with pytest.raises(ConfigError, match="model.arch=baku in the source checkpoint .*, model.arch=rt1 here"):
+        train_tiny("rt1", data, tmp_path, "ft", 2, [f"train.init_from={src}"])
