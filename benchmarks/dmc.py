@@ -6,6 +6,13 @@
         stable-baselines3's SAC (if importable; PYTHONPATH may point at a scratch install) on cartpole_swingup.
         Run it under the machine lock: flock /tmp/baku-heavy.lock python benchmarks/dmc.py candidates
 
+    python benchmarks/dmc.py e2e --tasks cartpole_swingup,reacher_easy --expert-budget 100000 --demos 100 \
+        --train-steps 3000 [--experts DIR] [--work DIR]
+        experts (resumed: a finished expert is not retrained) -> baku collect dmc -> baku train dmc (the preset:
+        chunk 3, batch 128, state) for --train-steps -> baku eval (10 episodes per task, 500 policy steps), then
+        a per-task table (expert return, BAKU normalized return with its 95% t interval) with the time of every
+        stage into benchmarks/results/dmc_e2e.json and .md. Each stage is resumable; run under the machine lock.
+
 Writes benchmarks/results/dmc_candidates.json with the load average before and after.
 """
 
@@ -112,13 +119,87 @@ def candidates(args) -> dict:
     return out
 
 
+def e2e(args) -> dict:
+    from baku.config import apply_overrides, preset
+    from baku.eval.runner import evaluate_checkpoint
+    from baku.experts.train import ExpertConfig, train_experts
+    from baku.suites.collect import CollectConfig, collect
+    from baku.train.checkpoint import resolve
+    from baku.train.loop import train
+
+    work = Path(args.work)
+    experts_dir = Path(args.experts or work / "experts")
+    load = {"before": open("/proc/loadavg").read().split()[:3]}
+    t = {}
+    t0 = time.perf_counter()
+    ex = train_experts(ExpertConfig(tasks=args.tasks, out=str(experts_dir), budget=args.expert_budget,
+                                    hidden=args.expert_hidden, batch=args.expert_batch, jobs=args.jobs,
+                                    progress=False))
+    t["experts_s (this run; a resumed expert counts its own train_s)"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    col = collect(CollectConfig(suite="dmc", tasks=args.tasks, demos=args.demos, out=str(work / "data"),
+                                images=False, experts=str(experts_dir)), progress=False)
+    t["collect_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    run_dir = work / "runs" / "dmc"
+    if (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir()):
+        run = run_dir  # trained already (resume with baku train --resume for more steps)
+    else:
+        cfg = apply_overrides(preset("dmc"), [f"data.path={work / 'data'}", f"train.out_dir={work / 'runs'}",
+                                              "train.run_name=dmc", f"train.steps={args.train_steps}",
+                                              f"train.save_every={args.train_steps}", "train.progress=false",
+                                              "train.log_every=100"])
+        run = train(cfg)
+    t["train_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = evaluate_checkpoint(resolve(run), episodes=args.episodes, out=work / "eval", workers=0, progress=False)
+    t["eval_s"] = time.perf_counter() - t0
+    load["after"] = open("/proc/loadavg").read().split()[:3]
+    rows = {}
+    for task, r in res["tasks"].items():
+        rows[task] = {"expert_return": ex[task]["return"], "expert_env_steps": ex[task]["env_steps"],
+                      "expert_train_s": ex[task]["train_s"], "demos_mean_return": col["expert"][task]["mean_return"],
+                      "baku": r["rate"], "baku_ci95": r["ci95"]}
+    out = {"tasks": rows, "mean": res["mean"]["rate"], "mean_ci95": res["mean"]["ci95"], "timing": t, "load": load,
+           "settings": vars(args), "paper_mean": {"BAKU": 0.70, "RT-1": 0.66, "MT-ACT": 0.59}}
+    lines = ["| task | expert return (env steps) | demos' mean return | BAKU normalized return [95% t CI] |",
+             "|---|---|---|---|"]
+    for task, r in rows.items():
+        lines.append(f"| {task} | {r['expert_return']:.0f} ({r['expert_env_steps']}) | {r['demos_mean_return']:.0f} "
+                     f"| {r['baku']:.3f} [{r['baku_ci95'][0]:.3f}-{r['baku_ci95'][1]:.3f}] |")
+    lines.append(f"| **mean** | | | **{out['mean']:.3f}** [{out['mean_ci95'][0]:.3f}-{out['mean_ci95'][1]:.3f}] "
+                 "(paper, 9 tasks: 0.70) |")
+    out["markdown"] = "\n".join(lines)
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("candidates")
     c.add_argument("--updates", type=int, default=2000)
     c.add_argument("--steps", type=int, default=4000)
+    e = sub.add_parser("e2e")
+    e.add_argument("--tasks", default="cartpole_swingup,reacher_easy")
+    e.add_argument("--expert-budget", type=int, default=100_000)
+    e.add_argument("--expert-hidden", type=int, default=128)
+    e.add_argument("--expert-batch", type=int, default=128)
+    e.add_argument("--jobs", type=int, default=2)
+    e.add_argument("--experts", default="")
+    e.add_argument("--demos", type=int, default=100)
+    e.add_argument("--train-steps", type=int, default=3000)
+    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("--work", default=".cache/dmc-e2e")
     args = p.parse_args(argv)
+    if args.cmd == "e2e":
+        res = e2e(args)
+        path = Path(__file__).parent / "results" / "dmc_e2e.json"
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(json.dumps(res, indent=1, default=str))
+        path.with_suffix(".md").write_text(res["markdown"] + "\n")
+        print(res["markdown"])
+        print(json.dumps({k: res[k] for k in ("timing", "load")}, indent=1))
+        return 0
     res = candidates(args)
     path = Path(__file__).parent / "results" / "dmc_candidates.json"
     path.parent.mkdir(exist_ok=True)
