@@ -48,16 +48,21 @@ def observation(policy, seed: int) -> dict:
     return obs
 
 
-def compare(ck, threads: int, steps: int, warmup: int = 20) -> dict:
+def compare(ck, threads: int, steps: int, warmup: int = 20, no_spin: bool = False) -> dict:
     import torch
 
+    from baku.export.runtime import OnnxBackend
     from baku.policy import Policy
 
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
+    export = Path(ck).parents[2] / "onnx"
     pols = {"torch": Policy.from_checkpoint(ck),
-            "onnx": Policy.from_checkpoint(ck, runtime="onnx", threads=threads)}
+            "onnx": Policy.from_checkpoint(ck, runtime="onnx", threads=threads, export_dir=export)}
     load_s = time.perf_counter() - t0
+    if no_spin:  # the same export with ONNX Runtime's idle threads yielding instead of spinning
+        pols["onnx_nospin"] = Policy(pols["torch"].model, pols["torch"].meta,
+                                     backend=OnnxBackend(export, threads, spin=False))
     obs = observation(pols["torch"], 0)
     ms = {k: [] for k in pols}
     diff = 0.0
@@ -67,7 +72,7 @@ def compare(ck, threads: int, steps: int, warmup: int = 20) -> dict:
         if i % 100 == 0:
             for p in pols.values():
                 p.reset()
-        order = ("torch", "onnx") if i % 2 == 0 else ("onnx", "torch")
+        order = list(pols) if i % 2 == 0 else list(pols)[::-1]
         acts = {}
         for k in order:
             t = time.perf_counter()
@@ -75,7 +80,7 @@ def compare(ck, threads: int, steps: int, warmup: int = 20) -> dict:
                 acts[k] = pols[k].act(obs)
             if i >= warmup:
                 ms[k].append((time.perf_counter() - t) * 1e3)
-        diff = max(diff, float(np.abs(acts["torch"] - acts["onnx"]).max()))
+        diff = max(diff, *(float(np.abs(acts["torch"] - a).max()) for a in acts.values()))
     out = {k: percentiles(v) for k, v in ms.items()}
     out["max_abs_action_diff"] = diff
     out["load_and_export_s"] = round(load_s, 1)
@@ -92,6 +97,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--steps", type=int, default=1000, help="timed steps per runtime (>= 1,000 for a p99)")
     ap.add_argument("--sizes", default="metaworld,libero")
+    ap.add_argument("--no-spin", action="store_true",
+                    help="also time the export with ONNX Runtime's spin-waiting off (session.intra_op.allow_spinning=0)")
     ap.add_argument("--out", default="", help="JSON (default benchmarks/results/runtime_latency_<threads>t.json)")
     args = ap.parse_args()
     out = Path(args.out or f"benchmarks/results/runtime_latency_{args.threads}t.json")
@@ -104,15 +111,18 @@ def main() -> int:
             size = dict(SIZES[name])
             target = size.pop("target_p99_ms")
             ck = random_checkpoint(Path(tmp) / name, **size)
-            r = {"size": name, "target_p99_ms": target, **compare(ck, args.threads, args.steps)}
+            r = {"size": name, "target_p99_ms": target, **compare(ck, args.threads, args.steps, no_spin=args.no_spin)}
             r["onnx_meets_target"] = r["onnx"]["p99_ms"] is not None and r["onnx"]["p99_ms"] <= target
             rows.append(r)
             print(f"{name:9s} torch p50 {r['torch']['median_ms']:6.2f} p99 {fmt(r['torch']['p99_ms']):>6s} ms | "
                   f"onnx p50 {r['onnx']['median_ms']:6.2f} p99 {fmt(r['onnx']['p99_ms']):>6s} ms "
                   f"(target p99 <= {target} ms: {'met' if r['onnx_meets_target'] else 'MISSED'}); "
+                  + (f"onnx no-spin p50 {r['onnx_nospin']['median_ms']:6.2f} p99 {fmt(r['onnx_nospin']['p99_ms'])}; "
+                     if "onnx_nospin" in r else "") +
                   f"max |action diff| {r['max_abs_action_diff']:.1e}", flush=True)
     header = {"command": f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '')} .venv/bin/python "
-                         f"benchmarks/runtime_latency.py --threads {args.threads} --steps {args.steps}",
+                         f"benchmarks/runtime_latency.py --threads {args.threads} --steps {args.steps}"
+                         + (" --no-spin" if args.no_spin else ""),
               "machine": machine_info(), "threads": args.threads, "batch": 1,
               "load": quiet_label(before, load_info(), own_threads=args.threads),
               "timed": "Policy.act(obs) of one env: observation checks, history, forward, temporal ensembling"}

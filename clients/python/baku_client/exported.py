@@ -104,9 +104,11 @@ def _compare(name: str, want: list, got: list, where: str) -> None:
 
 
 class ExportedNetwork:
-    """folder: an export folder. threads: ONNX Runtime intra-op threads (0 = its default)."""
+    """folder: an export folder. threads: ONNX Runtime intra-op threads (0 = its default). spin: let idle
+    worker threads spin-wait (ONNX Runtime's default: lowest latency on free cores; False yields the CPU,
+    kinder to other busy processes on a shared machine)."""
 
-    def __init__(self, folder, threads: int = 0, providers: list[str] | None = None):
+    def __init__(self, folder, threads: int = 0, providers: list[str] | None = None, spin: bool = True):
         self.folder = Path(folder)
         self.meta = md = read_metadata(self.folder)
         ort = import_onnxruntime()
@@ -122,6 +124,8 @@ class ExportedNetwork:
         if threads > 0:
             opts.intra_op_num_threads = int(threads)
         opts.inter_op_num_threads = 1
+        if not spin:
+            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         try:
             self.session = ort.InferenceSession(data, opts, providers=providers or ["CPUExecutionProvider"])

@@ -100,9 +100,9 @@ class OnnxBackend:
 
     name = "onnx"
 
-    def __init__(self, folder, threads: int = 0):
+    def __init__(self, folder, threads: int = 0, spin: bool = True):
         check_runtime("onnx")
-        self.net = ExportedNetwork(folder, threads=threads)
+        self.net = ExportedNetwork(folder, threads=threads, spin=spin)
         self.meta = self.net.meta
         self.folder = Path(folder)
 
