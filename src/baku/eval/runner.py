@@ -370,7 +370,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     timing = {"wall_s": wall, "env_steps": env_steps, "steps_per_s": env_steps / wall if wall else 0.0,
               "episodes_per_min": 60 * len(jobs) / wall if wall else 0.0, "workers": n_workers, "envs": n_slots,
               "startup_s": t0 - t_start, "rendered": bool(policy.model.cameras),
-              "threads": torch.get_num_threads()}
+              "threads": torch.get_num_threads(), "runtime": getattr(policy, "runtime", "torch")}
     goal = None if goals is None else {"prompt": policy.cfg.model.prompt,
                                        "goal_k": goals.k if goals.mode == "intermediate_goal" else None}
     settings = {"suite": p["suite"], "tasks": p["tasks"], "episodes": p["episodes"], "seed_offset": cfg.seed_offset,
