@@ -167,3 +167,31 @@ def test_serve_with_onnx_runtime(setup):
             client.infer({"images": {c: v[0] for c, v in _obs(1, 0)["images"].items()},
                           "proprio": np.zeros(PDIM, np.float32), "instruction": "an instruction never trained"})
         client.close()
+
+
+def test_eval_command_with_onnx_runtime(tmp_path, capsys):
+    """baku eval --runtime onnx on real Meta-World episodes: the same episodes as with torch."""
+    pytest.importorskip("metaworld")
+    from baku.cli import main
+    from baku.config import apply_overrides, preset
+    from baku.suites.collect import CollectConfig, collect
+    from baku.train.checkpoint import resolve
+    from baku.train.loop import train
+
+    data = tmp_path / "demos"
+    collect(CollectConfig(tasks="drawer-close", demos=2, image_size=32, out=str(data), tail=2), progress=False)
+    cfg = apply_overrides(preset("tiny"), [
+        "suite=metaworld", f"data.path={data}", "model.image_size=32", "data.use_proprio=false", "train.steps=5",
+        "train.batch_size=8", f"train.out_dir={tmp_path}", "train.run_name=run", "train.progress=false",
+        "data.val_fraction=0"])
+    ck = resolve(train(cfg))
+    res = {}
+    for rt in ("torch", "onnx"):
+        assert main(["eval", str(ck), "--episodes", "2", "--horizon", "10", "--workers", "0", "--videos", "0",
+                     "--no-progress", "--json", "--runtime", rt, "--out", str(tmp_path / rt)]) == 0
+        saved = json.loads((tmp_path / rt / "results.json").read_text())
+        assert saved["timing"]["runtime"] == rt
+        res[rt] = saved["tasks"]["drawer-close-v3"]
+    capsys.readouterr()
+    for a, b in zip(res["torch"]["episodes_detail"], res["onnx"]["episodes_detail"]):
+        assert a["seed"] == b["seed"] and a["length"] == b["length"] and a["success"] == b["success"]
