@@ -45,7 +45,8 @@ def add_parser(sub) -> None:
     p.add_argument("--max-instruction-chars", type=int, default=1000,
                    help="longest instruction accepted (default 1000 characters)")
     p.add_argument("--device", default="cpu", help="torch device for inference (cpu, cuda)")
-    p.add_argument("--threads", type=int, default=0, help="torch compute threads (0 = torch's default)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="compute threads, torch's or ONNX Runtime's (0 = the runtime's default)")
     p.add_argument("--max-batch", type=int, default=32,
                    help="requests of different robots run together in one forward pass (1 = no batching)")
     p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
