@@ -77,6 +77,9 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     assert second["env_steps"] == 3000 and second["episodes"] == 3
     assert [h["env_steps"] for h in second["history"]] == [1000, 2000, 3000]
     assert second["history"][0] == first["history"][0]
+    best = train_experts(ExpertConfig(budget=3000, keep="best", **cfg))["reacher_easy"]
+    top = max(second["history"], key=lambda h: h["return"])
+    assert best["return"] == top["return"] and best["best_env_steps"] == top["env_steps"]
     with pytest.raises(ValueError, match="hidden=16"):
         train_experts(ExpertConfig(budget=4000, **{**cfg, "hidden": 32}))
 

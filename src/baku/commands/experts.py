@@ -25,6 +25,8 @@ def add_parser(sub) -> None:
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--update-every", type=int, default=1, help="policy steps per update (2 halves the compute)")
+    p.add_argument("--keep", choices=["last", "best"], default="last",
+                   help="the expert is the last actor (as DrQ-v2's demos) or the best-evaluated one")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -56,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = ExpertConfig(tasks=args.tasks, out=args.out, budget=args.budget, budgets=parse_budgets(args.budgets),
                            jobs=args.jobs, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                            seed_steps=args.seed_steps, hidden=args.hidden, batch=args.batch, lr=args.lr,
-                           seed=args.seed, progress=not args.no_progress, update_every=args.update_every)
+                           seed=args.seed, progress=not args.no_progress, update_every=args.update_every, keep=args.keep)
         if min(cfg.eval_every, cfg.eval_episodes, cfg.jobs, cfg.hidden, cfg.batch, cfg.update_every) < 1:
             raise UserError("--eval-every, --eval-episodes, --jobs, --hidden, --batch and --update-every must be >= 1")
         results = train_experts(cfg)

@@ -63,6 +63,8 @@ class ExpertConfig:
     """Policy steps of the exploration-std decay (0 = a quarter of the budget's policy steps)."""
     update_every: int = 1
     """Policy steps per update (1: DrQ-v2's one update per policy step; 2 halves the compute)."""
+    keep: str = "last"
+    """Which actor becomes the expert: "last" (the final one, as DrQ-v2 demos) or "best" (the best evaluation)."""
     progress: bool = True
 
     def budget_for(self, task: str) -> int:
@@ -168,18 +170,29 @@ def train_task(cfg: ExpertConfig, task: str, position: int = 0) -> dict:
                 state["train_s"] += time.perf_counter() - t0
                 t0 = time.perf_counter()
                 state["np_rng"] = rng.bit_generator.state
+                if last > state.get("best_return", float("-inf")):  # kept for keep="best"
+                    save_file({k: v.contiguous() for k, v in agent.tensors().items() if k.startswith("actor.")},
+                              str(folder / "best.safetensors"))
+                    state["best_return"], state["best_env_steps"] = last, state["env_steps"]
                 _save(folder, agent, replay, state)
                 bar.set_postfix(eval_return=f"{last:.0f}", q=f"{losses.get('q', 0):.0f}")
                 next_eval = (state["env_steps"] // cfg.eval_every + 1) * cfg.eval_every
     finally:
         bar.close()
-    save_file({k: v.contiguous() for k, v in agent.tensors().items() if k.startswith("actor.")},
-              str(folder / "expert.safetensors"))
     final = state["history"][-1] if state["history"] else {"return": None}
+    if cfg.keep == "best" and (folder / "best.safetensors").exists():
+        import shutil
+
+        shutil.copyfile(folder / "best.safetensors", folder / "expert.safetensors")
+        final = {"return": state["best_return"]}
+    else:
+        save_file({k: v.contiguous() for k, v in agent.tensors().items() if k.startswith("actor.")},
+                  str(folder / "expert.safetensors"))
     info = {"task": task, "state_dim": s_dim, "action_dim": a_dim, "hidden": acfg.hidden, "budget": budget,
             "env_steps": state["env_steps"], "episodes": state["episodes"], "return": final["return"],
             "normalized_return": None if final["return"] is None else final["return"] / 1000.0,
-            "train_s": state["train_s"], "history": state["history"], "learner": "ddpg-nstep (baku.experts.agent)"}
+            "train_s": state["train_s"], "history": state["history"], "learner": "ddpg-nstep (baku.experts.agent)",
+            "keep": cfg.keep, "best_return": state.get("best_return"), "best_env_steps": state.get("best_env_steps")}
     (folder / "expert.json").write_text(json.dumps(info, indent=1))
     env.close()
     return info
