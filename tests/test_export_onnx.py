@@ -70,6 +70,9 @@ CASES = [
     ("gmm-mean-state", dict(state=4), ["model.head=gmm", "model.gmm_inference=mean"]),
     ("bet-argmax-pixels+proprio", dict(proprio=3), ["model.head=bet", "model.bet_inference=argmax"]),
     ("vqbet-argmax-pixels", dict(), ["model.head=vqbet", "model.vqbet_inference=argmax"]),
+    # the baselines (model.arch) export through the same predict interface
+    ("rt1-pixels+proprio-history2", dict(proprio=3), ["model.arch=rt1", "data.chunk=1", "data.history=2"]),
+    ("mtact-pixels", dict(), ["model.arch=mtact"]),
 ]
 
 
@@ -81,11 +84,15 @@ def test_exported_actions_match_pytorch(tmp_path, name, layout, overrides):
     onnx_pol = Policy.from_export(out)
     assert onnx_pol.runtime == "onnx" and torch_pol.runtime == "torch"
     for seed, n in ((0, 1), (1, 3)):  # dynamic batch: 1 and 3 rows through the same graph
-        obs = observation(torch_pol, n, seed, instruction=[INSTR[i % 2] for i in range(n)])
-        a, b = torch_pol.predict_chunk(obs), onnx_pol.predict_chunk(obs)
-        assert a.shape == b.shape == (n, torch_pol.chunk, torch_pol.action_dim)
-        assert np.abs(a - b).max() < 1e-4, (name, np.abs(a - b).max())
-        assert np.abs(a).max() > 1e-3  # not a trivially zero output
+        for p in (torch_pol, onnx_pol):
+            p.reset(num_envs=n)
+        for t in range(2):  # two steps: with data.history=2 the second stacks two different observations
+            obs = observation(torch_pol, n, seed + 10 * t, instruction=[INSTR[i % 2] for i in range(n)])
+            torch_pol.act(obs), onnx_pol.act(obs)
+            a, b = torch_pol.last_chunk, onnx_pol.last_chunk
+            assert a.shape == b.shape == (n, torch_pol.chunk, torch_pol.action_dim)
+            assert np.abs(a - b).max() < 1e-4, (name, np.abs(a - b).max())
+            assert np.abs(a).max() > 1e-3  # not a trivially zero output
     md = json.loads((out / "baku_export.json").read_text())
     assert md["head"] == torch_pol.cfg.model.head and md["batch"] == "dynamic" and md["opset"] >= 17
     assert md["instructions"] == list(INSTR) and md["stats"]["actions"]["min"]

@@ -77,6 +77,8 @@ def head_inference(model: BakuModel, deterministic: bool = False) -> str | None:
     """The inference mode the export runs for this head (None: the head has no modes). Raises ExportError
     for a head, or a head's mode, that cannot be a fixed graph."""
     name = model.cfg.model.head
+    if getattr(model.cfg.model, "arch", "baku") != "baku":  # RT-1 / MT-ACT: their own fixed heads
+        return None
     if name == "diffusion":
         raise ExportError("model.head=diffusion cannot be exported: its sampling loop (DDIM/DDPM, "
                           f"{model.head.inference_steps} steps) draws fresh Gaussian noise at every denoising "
@@ -97,19 +99,24 @@ def head_inference(model: BakuModel, deterministic: bool = False) -> str | None:
 
 
 class ExportGraph(nn.Module):
-    """BakuModel.predict with positional tensor inputs (``names``, in order) and the head mode fixed."""
+    """``model.predict`` (any architecture of ``baku.models.arch``: BAKU, RT-1, MT-ACT) with positional
+    tensor inputs (``names``, in order; the instruction as an index into ``instr_emb``) and the head's
+    inference mode fixed to ``inference`` while it runs."""
 
-    def __init__(self, model: BakuModel, names: list[str], inference: str | None):
+    def __init__(self, model: nn.Module, names: list[str], inference: str | None):
         super().__init__()
         self.model, self.names, self.inference = model, list(names), inference
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        m = self.model
-        batch = dict(zip(self.names, inputs))
-        feat = m.features(*m._inputs(batch))[:, -1:]
-        kw = {} if self.inference is None else {"inference": self.inference}
-        chunk = m.head.predict(feat, **kw).float()[:, 0]  # [B, q*A]
-        return m.normalizer.unnormalize("actions", chunk.reshape(chunk.shape[0], m.chunk, -1))
+        head = getattr(self.model, "head", None)
+        old = getattr(head, "inference", None)
+        if self.inference is not None:
+            head.inference = self.inference
+        try:
+            return self.model.predict(dict(zip(self.names, inputs))).float()  # [B, q, A] raw actions
+        finally:
+            if self.inference is not None:
+                head.inference = old
 
 
 def input_specs(model: BakuModel) -> list[dict]:
