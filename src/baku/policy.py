@@ -79,9 +79,7 @@ class Policy:
             raise ValueError(f"checkpoint {meta['path']} does not fit this baku version: missing {missing[:5]}, "
                              f"unexpected {unexpected[:5]}")
         if runtime == "onnx":
-            from baku.export.runtime import OnnxBackend, ensure_export
-
-            from baku.export.runtime import drop_temporary
+            from baku.export.runtime import OnnxBackend, drop_temporary, ensure_export
 
             folder = ensure_export(model, meta, export_dir, deterministic=deterministic)
             backend = OnnxBackend(folder, threads)
@@ -99,7 +97,7 @@ class Policy:
 
         backend = OnnxBackend(folder, threads)
         md = backend.meta
-        model = BakuModel(from_dict(md["config"]), ModelSpec(**md["spec"]), md["stats"])
+        model = make_model(from_dict(md["config"]), ModelSpec(**md["spec"]), md["stats"])
         backend.check_against(model)
         meta = {"config": md["config"], "spec": md["spec"], "stats": md["stats"], "step": md.get("step", 0),
                 "path": str(folder), "export": md}
