@@ -62,6 +62,16 @@ def test_ensembling_state_identical_across_runtimes_over_an_episode(setup):
     assert again.backend.folder == Path(export)
 
 
+def test_export_dir_of_another_checkpoint_is_refused(setup, tmp_path):
+    from baku.export.runtime import RuntimeUnavailable
+    from baku.serve.random_checkpoint import random_checkpoint
+
+    _, export, _ = setup
+    other = random_checkpoint(tmp_path, cameras=CAMS, image_size=SIZE, proprio_dim=PDIM, action_dim=ADIM, seed=1)
+    with pytest.raises(RuntimeUnavailable, match="another checkpoint"):
+        Policy.from_checkpoint(other, runtime="onnx", export_dir=export)
+
+
 def test_client_ensembler_matches_baku_on_the_same_chunk_sequence():
     from baku_client.runner import Ensembler
 
