@@ -127,7 +127,8 @@ def add_runtime_args(p) -> None:
     """``--runtime`` and ``--export-dir`` for the commands that run a policy (eval, serve, act)."""
     p.add_argument("--runtime", choices=list(RUNTIMES), default="torch",
                    help="inference runtime: torch (PyTorch eager, default) or onnx (ONNX Runtime; exports the "
-                        "checkpoint first unless CHECKPOINT is an export folder; needs the onnx extra)")
+                        "checkpoint first; serve and act also take an export folder as CHECKPOINT; needs the onnx "
+                        "extra)")
     p.add_argument("--export-dir", default=None, metavar="DIR",
                    help="--runtime onnx: keep the export in DIR and reuse it next time (default: a temporary "
                         "folder, re-exported each start, a few seconds)")
