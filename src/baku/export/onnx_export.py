@@ -12,8 +12,10 @@ trunk, head and the action un-normalization. Inputs (only those the configuratio
     goal_images  uint8   [B, V, H, W, 3]      goal-image prompts
     -> actions   float32 [B, q, A]            raw (un-normalized) action chunk for the last step
 
-B is dynamic by default (``batch=N`` fixes it). The folder holds ``model.onnx`` and
-``baku_export.json`` (see ``baku_client.exported`` for the metadata fields and the checks at load).
+B is dynamic by default (``batch=N`` fixes it). The folder holds ``model.onnx``,
+``baku_export.json`` (see ``baku_client.exported`` for the metadata fields and the checks at load) and
+``example.npz`` (random inputs with the PyTorch graph's actions on them: the self-check ``baku export``
+runs, and a quick check on another machine).
 
 Heads: ``mlp`` exports; ``gmm`` with inference mode/mean, ``bet`` and ``vqbet`` with argmax export
 (their ``sample`` inference draws random numbers inside the graph: refused unless ``deterministic``,
