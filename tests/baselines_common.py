@@ -25,11 +25,11 @@ def tiny_cfg(arch: str, extra: list[str] = ()):
     return apply_overrides(preset("tiny"), TINY[arch] + list(extra))
 
 
-def spec_and_stats(mode: str, action_dim: int = 3, const_dim: bool = False):
-    """A data spec (pixels: 2 cameras of 16 px; pixels+proprio; state) and its statistics, no dataset."""
+def spec_and_stats(mode: str, action_dim: int = 3, const_dim: bool = False, image_size: int = 16):
+    """A data spec (pixels: 2 cameras of 16 px, MT-ACT takes >= 32; pixels+proprio; state) and its statistics."""
     cams = ["front", "wrist"] if mode != "state" else []
     spec = ModelSpec(cameras=cams, action_dim=action_dim, proprio_dim=4 if mode == "pixels+proprio" else 0,
-                     state_dim=5 if mode == "state" else 0, image_size=16 if cams else 0,
+                     state_dim=5 if mode == "state" else 0, image_size=image_size if cams else 0,
                      instructions=["push left", "push right"])
     lo = -np.ones(action_dim)
     hi = np.ones(action_dim)

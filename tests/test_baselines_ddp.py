@@ -28,7 +28,7 @@ def _fixed_eps(self, mu: torch.Tensor) -> torch.Tensor:
 
 
 def _model(arch: str):
-    spec, stats = spec_and_stats("pixels+proprio")
+    spec, stats = spec_and_stats("pixels+proprio", image_size=32 if arch == "mtact" else 16)
     torch.manual_seed(0)
     return make_model(tiny_cfg(arch, ["data.use_proprio=true"]), spec, stats).train()
 

@@ -21,7 +21,7 @@ BAKU_TINY = ["model.n_layer=1", "model.hidden_dim=32", "model.repr_dim=32", "mod
 def data(tmp_path_factory):
     from baku.data.synthetic import make_toy_dataset
 
-    return make_toy_dataset(tmp_path_factory.mktemp("cmpdata") / "toy", episodes_per_task=3, image_size=16)
+    return make_toy_dataset(tmp_path_factory.mktemp("cmpdata") / "toy", episodes_per_task=3, image_size=32)  # MT-ACT takes >= 32 px
 
 
 def test_three_methods_same_budget_tables_and_resume(data, tmp_path, capsys):

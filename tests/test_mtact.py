@@ -21,7 +21,7 @@ MODES = ["pixels", "pixels+proprio", "state"]
 def data(tmp_path_factory):
     from baku.data.synthetic import make_toy_dataset
 
-    return make_toy_dataset(tmp_path_factory.mktemp("mtactdata") / "toy", episodes_per_task=6, image_size=16)
+    return make_toy_dataset(tmp_path_factory.mktemp("mtactdata") / "toy", episodes_per_task=6, image_size=32)
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +31,7 @@ def run(data, tmp_path_factory):
 
 @pytest.mark.parametrize("mode", MODES)
 def test_shapes(mode):
-    spec, stats = spec_and_stats(mode)
+    spec, stats = spec_and_stats(mode, image_size=32)
     model = make_model(tiny_cfg("mtact", mode_overrides(mode)), spec, stats)
     b = random_batch(model)
     n_extra = 1 + int(mode != "pixels") + 1  # [z] [proprio | state] [task]
@@ -41,7 +41,7 @@ def test_shapes(mode):
     assert model.predict(b).shape == (3, 4, 3)  # a chunk of q = 4 actions
     if mode != "state":
         tokens, pos = model.image_tokens(b["images"][:, -1])
-        assert tokens.shape == (3, 2 * 1 * 1, 32) and pos.shape == (1, 2, 32)  # 16 px -> 1x1 per view, 2 views
+        assert tokens.shape == (3, 2 * 1 * 1, 32) and pos.shape == (1, 2, 32)  # 32 px -> 1x1 per view, 2 views
 
 
 def test_kl_is_zero_when_the_posterior_is_the_prior():
@@ -52,7 +52,7 @@ def test_kl_is_zero_when_the_posterior_is_the_prior():
 
 
 def test_padded_chunk_steps_do_not_count():
-    spec, stats = spec_and_stats("pixels+proprio")
+    spec, stats = spec_and_stats("pixels+proprio", image_size=32)
     model = make_model(tiny_cfg("mtact", ["model.mtact_kl_weight=0"]), spec, stats).eval()
     b = random_batch(model)
     b["action_mask"][:, :, 2:] = False
@@ -68,7 +68,7 @@ def test_padded_chunk_steps_do_not_count():
 
 def test_state_mode_is_task_conditioned():
     """The authors' features mode drops the task embedding; here two instructions give two action chunks."""
-    spec, stats = spec_and_stats("state")
+    spec, stats = spec_and_stats("state", image_size=32)
     model = make_model(tiny_cfg("mtact", ["data.obs=state"]), spec, stats).eval()
     model.instr_emb.copy_(torch.randn(2, model.instr_emb.shape[1]))
     b = random_batch(model, B=2)
@@ -80,7 +80,7 @@ def test_state_mode_is_task_conditioned():
 def test_two_learning_rates_as_the_authors():
     from baku.train.loop import make_optimizer
 
-    spec, stats = spec_and_stats("pixels")
+    spec, stats = spec_and_stats("pixels", image_size=32)
     cfg = apply_overrides(preset("mtact-libero"), ["model.hidden_dim=32", "model.n_layer=1", "model.n_head=2",
                                                     "model.mtact_ffn=64"])
     model = make_model(cfg, spec, stats)
@@ -95,7 +95,7 @@ def test_two_learning_rates_as_the_authors():
 def test_images_are_scaled_once():
     """Training and inference see the same pixels: the loss's encoder input is the image / 255, ImageNet-
     normalized (the authors divide training images by 255 twice)."""
-    spec, stats = spec_and_stats("pixels")
+    spec, stats = spec_and_stats("pixels", image_size=32)
     model = make_model(tiny_cfg("mtact"), spec, stats).eval()
     seen = []
     model.backbone.register_forward_pre_hook(lambda mod, args: seen.append(args[0].detach().clone()))
@@ -173,6 +173,9 @@ def test_parameter_count_beside_the_authors():
 
 
 def test_bad_input_names_the_option():
+    spec, stats = spec_and_stats("pixels", image_size=16)
+    with pytest.raises(ValueError, match="model.image_size=16: MT-ACT's ResNet-18 downsamples by 32"):
+        make_model(tiny_cfg("mtact"), spec, stats)
     with pytest.raises(ConfigError, match="data.history=3"):
         apply_overrides(preset("mtact-metaworld"), ["data.history=3"])
     with pytest.raises(ConfigError, match="model.prompt=intermediate_goal"):

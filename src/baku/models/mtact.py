@@ -35,6 +35,7 @@ from baku.models.resnet_film import BasicBlock, _gn
 from baku.models.text import TEXT_DIM
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
+MIN_IMAGE = 32  # px: the backbone's total stride
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
@@ -67,6 +68,10 @@ class MTACTModel(BaselineModel):
         super().__init__(cfg, spec, stats)
         m = cfg.model
         D = m.hidden_dim
+        if self.cameras and 0 < spec.image_size < MIN_IMAGE:
+            raise ValueError(f"model.image_size={spec.image_size}: MT-ACT's ResNet-18 downsamples by 32; use images of "
+                             f"{MIN_IMAGE} px or more (re-import with --image-size {MIN_IMAGE}): smaller ones leave its "
+                             f"last stage a 1x1 map on a 1x1 input, where CPU bf16 training hit NaN gradients")
         if self.cameras:
             self.backbone = ResNet18()
             self.input_proj = nn.Conv2d(ResNet18.num_channels, D, 1)
