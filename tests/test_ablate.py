@@ -94,7 +94,9 @@ def test_rows_are_evaluated_and_the_table_reports_their_success(tmp_path, monkey
     md = (out / "ablation_chunking.md").read_text().splitlines()
     for row in res["rows"]:
         line = next(s for s in md if s.startswith(f"| {row['label']} |"))
-        assert f"{row['success']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]" in line and "—" not in line
+        cells = [c.strip() for c in line.split("|")[1:-1]]  # variant, success, paper, train time, per hour
+        assert cells[1] == f"{row['success']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]"
+        assert "—" not in cells[:4]  # success and paper are given (per hour needs a measured training time)
     assert json.loads((out / "ablation_chunking.json").read_text()) == res
     calls.clear()
     again = run_group("chunking", base, out, eval_kw, log=lambda *a: None)  # trained and evaluated: reused
