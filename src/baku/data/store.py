@@ -31,6 +31,7 @@ This module is numpy-only (no torch): it loads in tiny processes and tools.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -241,6 +242,18 @@ class DatasetWriter:
                 raise DatasetError(f"{self.final} appeared while writing; the new data is kept at {self.root}")
             os.rename(self.root, self.final)
         return self.final
+
+    @contextlib.contextmanager
+    def rollback_on_error(self):
+        """Inside this block, a failure while appending to an existing dataset rolls back (``rollback``)
+        before it propagates: importers use it so a failed append never leaves stale statistics. A new
+        dataset keeps its partial folder instead (a re-run resumes it)."""
+        try:
+            yield self
+        except BaseException:
+            if self.appending:
+                self.rollback()
+            raise
 
     def __enter__(self) -> "DatasetWriter":
         return self

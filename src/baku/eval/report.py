@@ -197,6 +197,12 @@ def bar_chart(results: dict, path: str | os.PathLike) -> str:
                   else "success rate (95% Wilson CI)")
     ax.set_title(f"{results['suite']}: {results['episodes_per_task']} episodes/task, step {results.get('step')}")
     ax.legend(loc="lower right", fontsize=8)
+    return _save(fig, path)
+
+
+def _save(fig, path) -> str:
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -230,10 +236,7 @@ def training_curve(log_jsonl: str | os.PathLike, path: str | os.PathLike) -> str
         ax2.set_ylabel("eval success")
     ax.legend(loc="upper right", fontsize=8)
     ax.set_title("training loss")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
+    return _save(fig, path)
 
 
 def success_points(rows: list[dict]) -> dict[str, list[tuple[float, float]]]:
@@ -273,10 +276,7 @@ def success_curve(log_jsonl: str | os.PathLike, path: str | os.PathLike) -> str 
     ax.set_ylim(0, 1.05)
     ax.legend(loc="lower right", fontsize=8)
     ax.set_title("success against training time")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
+    return _save(fig, path)
 
 
 def write_report(results: dict, out: str | os.PathLike) -> dict[str, str]:

@@ -332,7 +332,7 @@ def import_lerobot(src_path: str | Path, out: str | Path, opts: LeRobotOptions |
             "robot_type": src.info.get("robot_type"), "action_meaning": src.names(opts.action),
             "lerobot_version": src.version}
     written = skipped = 0
-    with DatasetWriter(out, meta=meta) as w:
+    with DatasetWriter(out, meta=meta) as w, w.rollback_on_error():  # a failed append: as it was
         done = ResumeIndex(w)
         todo = [e for e in episodes if (e.data_file, e.index) not in done]
         skipped = len(episodes) - len(todo)
@@ -343,11 +343,6 @@ def import_lerobot(src_path: str | Path, out: str | Path, opts: LeRobotOptions |
                 w.add(_episode(src, ref, table, cams, proprio, state, opts))
                 written += 1
                 bar.update(1)
-        except BaseException:
-            if w.appending:  # the dataset existed: back to its episodes and statistics
-                w.rollback()
-                written = 0
-            raise
         finally:
             bar.close()
     return {"out": str(out), "written": written, "skipped": skipped, "episodes": written + skipped}

@@ -197,7 +197,7 @@ def import_hdf5(src: str | Path, out: str | Path, opts: Hdf5Options | None = Non
         meta["suite"] = "libero"
     written = skipped = 0
     try:
-        with DatasetWriter(out, meta=meta) as w:
+        with DatasetWriter(out, meta=meta) as w, w.rollback_on_error():  # a failed append: as it was
             done = ResumeIndex(w)
             bar = progress(sum(len(p.demos) for p in plans), f"import {opts.preset}", opts.progress)
             try:
@@ -218,11 +218,6 @@ def import_hdf5(src: str | Path, out: str | Path, opts: Hdf5Options | None = Non
                                 raise DatasetError(f"{p.source}/{name}: {e}{hint}") from None
                             written += 1
                             bar.update(1)
-            except BaseException:
-                if w.appending:  # the dataset existed: back to its episodes and statistics
-                    w.rollback()
-                    written = 0
-                raise
             finally:
                 bar.close()
     finally:
