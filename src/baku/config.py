@@ -189,6 +189,11 @@ class ModelConfig:
 class TrainConfig:
     steps: int = 600_000
     """Optimizer steps."""
+    time_limit_min: float = 0.0
+    """Stop after this many minutes of training clock (the ``train_s`` of log.jsonl, continued across
+    resumes) even if train.steps is not reached, saving a checkpoint at the step reached; 0 = off.
+    ``baku demo`` sets it from its whole-command budget (--minutes). A cosine schedule still decays over
+    train.steps."""
     batch_size: int = 64
     """Global batch size (split evenly across DDP ranks)."""
     lr: float = 1e-4
@@ -229,6 +234,10 @@ class TrainConfig:
     """'auto' (cuda if present), 'cpu', 'cuda'."""
     threads: int = 0
     """Torch compute threads (0 = all cores minus data workers)."""
+    adapt_threads: bool = True
+    """CPU, one process: use fewer compute threads while other processes keep cores busy, back to
+    train.threads when they stop (``baku.train.contention``): a spinning OpenMP team beside one busy
+    process ran 3-6x slower here. Changes are printed and logged (``threads`` in log.jsonl)."""
     retain_memory: bool = True
     """CPU: keep freed memory in the process (glibc mallopt) so steps do not re-fault ~1 GB of pages."""
     fused_kernels: bool = True
@@ -442,6 +451,7 @@ def validate(cfg: Config) -> None:
                                                                 "hold out episodes by name or by fraction, not both "
                                                                 "(with data.val_episodes, set data.val_fraction=0)"),
         (cfg.train.steps >= 1, "train.steps must be >= 1"),
+        (cfg.train.time_limit_min >= 0, f"train.time_limit_min={cfg.train.time_limit_min} must be >= 0 (0 = off)"),
         (cfg.train.batch_size >= 1, "train.batch_size must be >= 1"),
         (cfg.train.lr > 0, "train.lr must be > 0"),
         (0 <= cfg.train.ema < 1, "train.ema must be in [0, 1)"),

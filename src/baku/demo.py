@@ -1,19 +1,21 @@
 """The embedded default main job: Meta-World demonstrations -> BAKU from pixels -> evaluation -> report.
 
-``baku demo`` on a 2-core CPU machine, end to end in under 30 minutes:
+``baku demo`` on a 2-core CPU machine, end to end within a wall-clock budget (``--minutes``, default 25,
+so that ``make demo`` with its set-up stays near 30 minutes):
 
-1. **collect** scripted-expert demonstrations for a few Meta-World tasks at 84x84
-   (fast render setting: shadows, reflections, MSAA off);
-2. **train** the paper's BAKU architecture (FiLM ResNet-18 stem + 2 stages, 8-layer GPT
-   trunk, MLP head, chunk 10, temporal ensembling; 8.5M parameters) for a CPU budget of
-   steps instead of the paper's 600k;
+1. **collect** scripted-expert demonstrations for the MT10 tasks at 84x84 (fast render setting:
+   shadows, reflections, MSAA off), in parallel worker processes;
+2. **train** the paper's BAKU architecture (FiLM ResNet-18 stem + 2 stages, 8-layer GPT trunk, MLP
+   head, chunk 10, temporal ensembling) for as many steps as the budget leaves after collection and
+   a reserve for evaluation (``train.time_limit_min``; a fixed ``--steps`` instead when ``--minutes 0``),
+   so that a slower CPU trains fewer steps rather than overrunning;
 3. **evaluate** 10 episodes per task on evaluation seeds disjoint from the demonstrations;
 4. write a **report folder**: resolved config, training curve, success table and chart,
    videos, and ``summary.md`` with the headline numbers and the wall time of each stage.
 
-Every stage is resumable: re-running the same command reuses a finished dataset, resumes
-an interrupted training run and re-evaluates. The trade-off (tasks, demos, steps) is
-documented in docs/metaworld.md.
+Every stage is resumable: re-running the same command reuses a finished dataset, resumes an
+interrupted training run (with the training budget planned by the first run, ``plan.json``) and
+re-evaluates. The trade-off (tasks, demos, minutes) is documented in docs/metaworld.md.
 """
 
 from __future__ import annotations
@@ -25,28 +27,43 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from baku.suites.metaworld_tasks import EASY
-
 DEFAULT_STEPS = 3000
 DEFAULT_DEMOS = 20
+DEFAULT_MINUTES = 25.0
+MAX_STEPS = 100_000
+"""The step cap of a budgeted run (the time limit stops it long before on a CPU)."""
 
 
 @dataclass
 class DemoConfig:
     out: str = "runs/demo"
-    tasks: str = ",".join(EASY)
+    tasks: str = "mt10"
     demos: int = DEFAULT_DEMOS
-    steps: int = DEFAULT_STEPS
+    steps: int = 0
+    """Training steps; 0 = as many as the budget allows (``minutes`` must be > 0). With both, a cap."""
+    minutes: float = DEFAULT_MINUTES
+    """Wall-clock budget of the whole command (collection + training + evaluation); 0 = no budget."""
     batch_size: int = 64
     episodes: int = 10
     image_size: int = 84
-    workers: int = 1
+    workers: int = min(2, os.cpu_count() or 1)
     videos: int = 2
     success: str = "any"
     """Evaluation success rule (``baku.eval.outcome``); ``last`` runs every episode to its horizon and
     reports both rules."""
     overrides: tuple[str, ...] = ()
     progress: bool = True
+
+
+def process_age_s() -> float:
+    """Seconds since this process started (Linux; 0 elsewhere): the budget counts Python's and torch's
+    start-up too, which a user waits through as well."""
+    try:
+        start_ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return max(0.0, uptime - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return 0.0
 
 
 def _stage(name: str, timings: dict, fn):
@@ -58,15 +75,66 @@ def _stage(name: str, timings: dict, fn):
     return out
 
 
-def train_config(dc: DemoConfig, data: Path, out: Path):
+class BudgetError(ValueError):
+    """A --minutes / --steps combination that cannot run (the message names the option)."""
+
+
+def check_budget(dc: DemoConfig) -> None:
+    if dc.minutes < 0 or dc.steps < 0:
+        raise BudgetError(f"--minutes={dc.minutes:g} and --steps={dc.steps} must be >= 0")
+    if dc.minutes == 0 and dc.steps == 0:
+        raise BudgetError("--minutes 0 (no budget) needs a step count: give --steps N")
+
+
+def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 0.0):
     from baku.config import apply_overrides, preset
 
+    steps = dc.steps or MAX_STEPS
     cfg = preset("metaworld")
-    overrides = [f"data.path={data}", f"train.steps={dc.steps}", f"train.batch_size={dc.batch_size}",
-                 f"train.out_dir={out}", "train.run_name=train", f"train.save_every={max(500, dc.steps // 4)}",
-                 f"train.log_every={max(10, min(100, dc.steps // 60))}", f"model.image_size={dc.image_size}",
-                 f"train.progress={str(dc.progress).lower()}", *dc.overrides]
+    overrides = [f"data.path={data}", f"train.steps={steps}", f"train.batch_size={dc.batch_size}",
+                 f"train.out_dir={out}", "train.run_name=train",
+                 f"train.save_every={max(500, steps // 4) if not time_limit_min else 1000}",
+                 f"train.log_every={max(10, min(100, steps // 60))}", f"model.image_size={dc.image_size}",
+                 f"train.time_limit_min={time_limit_min:.2f}", f"train.progress={str(dc.progress).lower()}",
+                 *dc.overrides]
     return apply_overrides(cfg, overrides)
+
+
+EVAL_MARGIN_S = 45.0
+"""Start-up of training and evaluation, report and videos: not counted by either clock."""
+
+
+def eval_reserve_s(tasks: list[str], episodes: int, workers: int, collect_steps_per_s: float) -> float:
+    """Seconds to keep for the final evaluation: every episode to its full horizon at the rate collection
+    rendered (inference costs less than the scripted expert's rendering saves; measured 42-55 env steps/s
+    for evaluation against 50-110 for collection per worker), 40 steps/s per worker when collection was
+    reused."""
+    from baku.suites import get_suite
+
+    suite = get_suite("metaworld")
+    steps = episodes * sum(suite.task(t).horizon for t in tasks)
+    rate = 0.6 * collect_steps_per_s if collect_steps_per_s > 0 else 40.0 * workers
+    return steps / max(rate, 10.0) + EVAL_MARGIN_S
+
+
+def plan_training(dc: DemoConfig, out: Path, elapsed_s: float, tasks: list[str], collect_rate: float) -> dict:
+    """The training time limit (minutes) for this budget, planned once and kept in ``out/plan.json`` so
+    that a re-run resumes to the same budget instead of re-planning with the collection already done."""
+    path = out / "plan.json"
+    if path.exists():
+        plan = json.loads(path.read_text())
+        if plan.get("minutes") == dc.minutes:
+            return plan
+    reserve = eval_reserve_s(tasks, dc.episodes, dc.workers, collect_rate)
+    train_s = dc.minutes * 60 - elapsed_s - reserve if dc.minutes else 0.0
+    if dc.minutes and train_s < 60:
+        raise BudgetError(f"--minutes {dc.minutes:g} leaves {train_s:.0f} s for training after collection "
+                         f"({elapsed_s:.0f} s) and the evaluation reserve ({reserve:.0f} s): give more minutes, "
+                         "fewer tasks or episodes")
+    plan = {"minutes": dc.minutes, "collect_and_setup_s": round(elapsed_s, 1), "eval_reserve_s": round(reserve, 1),
+            "time_limit_min": round(train_s / 60, 2) if dc.minutes else 0.0}
+    path.write_text(json.dumps(plan, indent=1))
+    return plan
 
 
 def run_demo(dc: DemoConfig) -> dict:
@@ -82,14 +150,21 @@ def run_demo(dc: DemoConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     data, run_dir, report = out / "data", out / "train", out / "report"
     timings: dict[str, float] = {}
-    t_all = time.perf_counter()
+    t_all, started_s = time.perf_counter(), process_age_s()
+    timings["start-up"] = started_s
     ccfg = CollectConfig(suite="metaworld", tasks=dc.tasks, demos=dc.demos, image_size=dc.image_size, out=str(data),
                          workers=dc.workers, render="fast")
+    check_budget(dc)
     collected = _stage("collect demonstrations", timings, lambda: collect(ccfg, progress=dc.progress))
-
-    cfg = train_config(dc, data, out)
+    plan = plan_training(dc, out, time.perf_counter() - t_all + started_s, list(ccfg.tasks),
+                         collected.get("steps_per_s", 0.0))
+    if plan["time_limit_min"]:
+        print(f"== budget {dc.minutes:g} min: collection took {plan['collect_and_setup_s']:.0f} s, "
+              f"{plan['eval_reserve_s']:.0f} s kept for evaluation; training gets {plan['time_limit_min']:.1f} min",
+              flush=True)
+    cfg = train_config(dc, data, out, plan["time_limit_min"])
     done = trained_steps(run_dir)
-    if done >= dc.steps:
+    if done >= cfg.train.steps:
         print(f"== train: {run_dir} already has step {done}; skipping")
         timings["train"] = 0.0
     else:
@@ -106,10 +181,10 @@ def run_demo(dc: DemoConfig) -> dict:
     (report / "config.json").write_text((run_dir / "config.json").read_text())
     curve = training_curve(run_dir / "log.jsonl", report / "training_curve.png")
     learning = success_curve(run_dir / "log.jsonl", report / "success_vs_minutes.png")  # with train.eval_every
-    wall = time.perf_counter() - t_all
+    wall = time.perf_counter() - t_all + started_s
     summary = {"report": str(report), "run": str(run_dir), "dataset": str(data), "tasks": results["tasks"] and
                list(results["tasks"]), "demos_per_task": dc.demos, "train_steps": trained_steps(run_dir),
-               "batch_size": dc.batch_size, "mean_success": results["mean"]["rate"],
+               "batch_size": dc.batch_size, "budget": plan, "mean_success": results["mean"]["rate"],
                "mean_ci95": results["mean"]["ci95"], "success_rule": results["success_rule"],
                "by_rule": {k: {"rate": v["rate"], "ci95": v["ci95"]} for k, v in results["by_rule"].items()},
                "per_task": {t: r["rate"] for t, r in results["tasks"].items()}, "timings_s": timings,
@@ -143,9 +218,12 @@ def _setting_lines(cfg: dict, results: dict) -> tuple[str, str, str]:
             f"{model.get('head', '?')} head, chunk {data.get('chunk', '?')}" + (" (the paper's architecture)"
                                                                                if paper else ""))
     precision = train.get("precision", "precision unknown")
+    limit = train.get("time_limit_min") or 0
     suite = {"metaworld": "Meta-World", "libero": "LIBERO"}.get(results.get("suite"), results.get("suite", "?"))
     title = f"# baku demo: BAKU on {suite} from {'pixels' if obs == 'pixels' else 'state'}"
-    return title, seen, f"{arch}, {precision} (as the run resolved train.precision)"
+    budget = (f"; training clock limited to {limit:.1f} min (train.time_limit_min, planned from the command's "
+              "--minutes budget)" if limit else "")
+    return title, seen, f"{arch}, {precision} (as the run resolved train.precision){budget}"
 
 
 def _summary_md(s: dict, results: dict) -> str:
@@ -164,7 +242,7 @@ def _summary_md(s: dict, results: dict) -> str:
              f"- demonstrations: {s['demos_per_task']} per task from Meta-World's scripted experts "
              f"(the paper: 35 from RL experts), {seen}",
              f"- training: {s['train_steps']} steps at batch {s['batch_size']} (the paper: 600k), {arch}",
-             f"- wall time: {s['wall_s'] / 60:.1f} min (collect {t.get('collect demonstrations', 0):.0f} s, train "
+             f"- wall time: {s['wall_s'] / 60:.1f} min (start-up {t.get('start-up', 0):.0f} s, collect {t.get('collect demonstrations', 0):.0f} s, train "
              f"{t.get('train', 0):.0f} s, evaluate {t.get('evaluate', 0):.0f} s)", "",
              "Files: `results.md` (table), `success.png` (per-task chart), `training_curve.png`, `config.json` "
              "(resolved config), `videos/`.", ""]

@@ -6,19 +6,26 @@ import argparse
 
 
 def add_parser(sub) -> None:
-    from baku.demo import DEFAULT_DEMOS, DEFAULT_STEPS, DemoConfig
+    from baku.demo import DEFAULT_DEMOS, DEFAULT_MINUTES, DEFAULT_STEPS, DemoConfig
 
     d = DemoConfig()
     p = sub.add_parser("demo", help="end to end on Meta-World: collect, train BAKU from pixels, evaluate, report",
-                       description="Collect scripted-expert Meta-World demonstrations, train BAKU from 84x84 "
-                                   "pixels, evaluate 10 episodes per task and write a report folder. About 25 "
-                                   "minutes on 2 CPU cores with the defaults. Re-running resumes.")
+                       description="Collect scripted-expert Meta-World demonstrations (MT10 by default), train "
+                                   "BAKU from 84x84 pixels for as long as the time budget allows, evaluate 10 "
+                                   "episodes per task and write a report folder. The whole command keeps to "
+                                   f"--minutes (default {DEFAULT_MINUTES:g}): a slower CPU trains fewer steps. "
+                                   "Re-running resumes.")
     p.add_argument("--out", default=d.out, help=f"output folder (default {d.out})")
     p.add_argument("--tasks", default=d.tasks, help=f"Meta-World tasks (default: {d.tasks})")
     p.add_argument("--demos", type=int, default=DEFAULT_DEMOS, help=f"demonstrations per task (default "
                                                                      f"{DEFAULT_DEMOS})")
-    p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help=f"training steps (default {DEFAULT_STEPS}; "
-                                                                     "the paper: 600000)")
+    p.add_argument("--minutes", type=float, default=None,
+                   help=f"wall-clock budget of the whole command: training gets what collection and an "
+                        f"evaluation reserve leave (default {DEFAULT_MINUTES:g}; 0 = no budget, train --steps; "
+                        "with --steps too, the steps are a cap)")
+    p.add_argument("--steps", type=int, default=None,
+                   help=f"a fixed number of training steps instead of the time budget (e.g. {DEFAULT_STEPS}; the "
+                        "paper: 600000); reproducible across machines, unlike --minutes")
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--episodes", type=int, default=d.episodes, help="evaluation episodes per task")
     p.add_argument("--workers", type=int, default=d.workers, help="collection/evaluation worker processes")
@@ -33,16 +40,18 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from baku.cli import UserError
-    from baku.demo import DemoConfig, run_demo
+    from baku.demo import BudgetError, DemoConfig, run_demo
     from baku.suites.base import SuiteError
     from baku.suites.render import RenderBackendError
 
-    dc = DemoConfig(out=args.out, tasks=args.tasks, demos=args.demos, steps=args.steps, batch_size=args.batch_size,
+    minutes = args.minutes if args.minutes is not None else (0.0 if args.steps else DemoConfig.minutes)
+    dc = DemoConfig(out=args.out, tasks=args.tasks, demos=args.demos, steps=args.steps or 0, minutes=minutes,
+                    batch_size=args.batch_size,
                     episodes=args.episodes, workers=args.workers, videos=args.videos, success=args.success,
                     overrides=tuple(args.overrides), progress=not args.no_progress)
     try:
         s = run_demo(dc)
-    except (SuiteError, RenderBackendError) as e:
+    except (SuiteError, RenderBackendError, BudgetError) as e:
         raise UserError(str(e)) from None
     lo, hi = s["mean_ci95"]
     print()

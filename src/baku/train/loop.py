@@ -184,7 +184,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
                              cfg.data.prefetch, pin=device.type == "cuda")
     logger = RunLogger(run_dir, enabled=rank == 0)
     # Training wall clock, continued across resumes: learning curves plot success against it.
-    clock0, t_clock = (logger.last("train_s", 0.0) if resuming else 0.0), time.perf_counter()
+    clock0, t_clock = (logger.last("train_s", 0.0) if resuming else 0.0), _clock()
     bar = None
     if rank == 0 and t.progress and stop > start:
         from tqdm import tqdm
@@ -201,6 +201,11 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
         ckpt.save_checkpoint(run_dir, step, sd, built.meta, opt, raw_sd=model.state_dict() if ema else None,
                              keep=t.keep_checkpoints, device=device)
 
+    out_of_time = _time_limit(t.time_limit_min, clock0, t_clock, world, device)
+    if out_of_time(start) and stop > start:
+        print(f"train: the run's training clock already reached train.time_limit_min={t.time_limit_min:g} "
+              f"at step {start}; nothing to train", flush=True)
+        stop = start
     try:
         for step in range(start, stop):
             batch = _to_device(stream.next(), device)
@@ -220,6 +225,11 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
             done = step + 1
             if bar is not None:
                 bar.update(1)
+            if done < stop and out_of_time(done):
+                if rank == 0:
+                    print(f"\ntrain: train.time_limit_min={t.time_limit_min:g} reached at step {done} of "
+                          f"{t.steps}; saving and stopping", flush=True)
+                stop = done
             # Validation runs on its own schedule (train.val_every), not only on log steps; its row is logged.
             val_due = built.val_sampler is not None and rank == 0 and (
                 (t.val_every and done % t.val_every == 0) or done == stop)
@@ -228,7 +238,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
                 wait = stream.wait_s - acc["wait"]
                 row = {"loss": acc["loss"] / acc["n"], "lr": sched.get_last_lr()[0], "grad_norm": acc["gn"] / acc["n"],
                        "samples_per_s": acc["n"] * t.batch_size / dt, "data_wait_s": wait, "compute_s": dt - wait,
-                       "data_wait_frac": wait / dt, "train_s": round(clock0 + time.perf_counter() - t_clock, 2)}
+                       "data_wait_frac": wait / dt, "train_s": round(clock0 + _clock() - t_clock, 2)}
                 row.update({k: float(v) for k, v in out.items() if k != "loss" and torch.is_tensor(v) and v.numel() == 1})
                 if val_due:
                     row["val_loss"] = _validate(model, built.val_sampler, cfg, device, autocast)
@@ -243,6 +253,8 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
                 save(done)
                 if eval_due:
                     bg.maybe_start(done, ckpt.resolve(run_dir))
+            if done == stop:
+                break
         if stop > start:
             save(stop)
         if bg is not None:  # finish the running evaluation; evaluate the last step if it is due
@@ -265,6 +277,28 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     if world > 1:
         dist.barrier()
     return run_dir
+
+
+_clock = time.perf_counter
+"""The training clock (``train_s``, train.time_limit_min); tests replace it with a simulated one."""
+
+
+def _time_limit(minutes: float, clock0: float, t_clock: float, world: int, device):
+    """``out_of_time(step) -> bool`` for train.time_limit_min (never true when 0). Under DDP rank 0's clock
+    decides, broadcast every step, so that every rank stops at the same step."""
+    if minutes <= 0:
+        return lambda step: False
+    limit_s = minutes * 60.0
+
+    def out_of_time(step: int) -> bool:
+        over = clock0 + _clock() - t_clock >= limit_s
+        if world > 1:
+            flag = torch.tensor([1.0 if over else 0.0], device=device)
+            dist.broadcast(flag, src=0)
+            over = bool(flag.item())
+        return over
+
+    return out_of_time
 
 
 def _background_eval(cfg: Config, run_dir: Path, data_suite: str):

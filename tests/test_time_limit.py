@@ -1,0 +1,79 @@
+"""train.time_limit_min stops a run at the step its training clock runs out, saves it, and a resumed run
+with the clock already spent trains nothing; ``baku demo`` plans that limit from its --minutes budget.
+
+The training clock is simulated (every reading advances it by 1 s), so the step where the limit bites
+is known exactly and no test depends on this machine's speed.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from baku.config import ConfigError, apply_overrides, preset
+from baku.train import loop
+from baku.train.checkpoint import trained_steps
+
+from conftest import TINY
+
+
+@pytest.fixture
+def simulated_clock(monkeypatch):
+    t = {"now": 0.0}
+
+    def clock():
+        t["now"] += 1.0
+        return t["now"]
+
+    monkeypatch.setattr(loop, "_clock", clock)
+    return t
+
+
+def _cfg(data, out, extra):
+    return apply_overrides(preset("tiny"), [f"data.path={data}", f"train.out_dir={out}", "train.run_name=r",
+                                            "train.steps=200", *TINY, *extra])
+
+
+def test_limit_stops_and_saves_at_the_step_reached(toy_dataset, tmp_path, simulated_clock):
+    # Readings: 1 at the start (t_clock), then one per step for the limit and one per log row (every 10
+    # steps); a 0.5-min limit (30 s) is crossed after 27 steps: 1 + 27 + 2 log rows = 30.
+    run = loop.train(_cfg(toy_dataset, tmp_path, ["train.time_limit_min=0.5"]))
+    reached = trained_steps(run)
+    assert 20 < reached < 40, reached
+    rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert rows[-1]["step"] == reached  # the last step is logged and saved, not lost
+    assert rows[-1]["train_s"] >= 29
+
+    # Resuming with the clock spent trains nothing more.
+    again = loop.train(_cfg(toy_dataset, tmp_path, ["train.time_limit_min=0.5"]), resume=run)
+    assert trained_steps(again) == reached
+
+
+def test_no_limit_trains_every_step(toy_dataset, tmp_path, simulated_clock):
+    run = loop.train(_cfg(toy_dataset, tmp_path, ["train.steps=40"]))
+    assert trained_steps(run) == 40
+
+
+def test_negative_limit_is_rejected_naming_the_key():
+    with pytest.raises(ConfigError, match="train.time_limit_min"):
+        apply_overrides(preset("tiny"), ["train.time_limit_min=-1"])
+
+
+def test_demo_plans_training_from_the_budget(tmp_path):
+    from baku.demo import BudgetError, DemoConfig, eval_reserve_s, plan_training
+
+    tasks = ["reach-v3", "push-v3"]
+    reserve = eval_reserve_s(tasks, 10, 2, collect_steps_per_s=100.0)
+    dc = DemoConfig(out=str(tmp_path), minutes=20.0, episodes=10, workers=2)
+    plan = plan_training(dc, tmp_path, elapsed_s=120.0, tasks=tasks, collect_rate=100.0)
+    assert plan["time_limit_min"] == pytest.approx((20 * 60 - 120 - reserve) / 60, abs=0.01)
+    # A re-run keeps the first plan (collection is then instant, so re-planning would train longer).
+    assert plan_training(dc, tmp_path, elapsed_s=1.0, tasks=tasks, collect_rate=0.0) == plan
+    # Full horizons at 60% of the collection rate, plus the fixed margin.
+    from baku.suites import get_suite
+
+    steps = 10 * sum(get_suite("metaworld").task(t).horizon for t in tasks)
+    assert reserve == pytest.approx(steps / 60.0 + 45.0)
+    with pytest.raises(BudgetError, match="--minutes 2 leaves"):
+        plan_training(DemoConfig(minutes=2.0), tmp_path / "other", 100.0, tasks, 100.0)
