@@ -27,6 +27,7 @@ from baku.models.arch import check_arch
 from baku.train import checkpoint as ckpt
 from baku.train import init_from, rng
 from baku.train.build import build, fingerprint
+from baku.train.contention import governor_for, loader_worker_pids
 from baku.train.loader import BatchStream
 from baku.train.logger import RunLogger
 from baku.train.memory import retain_freed_memory
@@ -128,6 +129,9 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     t = cfg.train
     threads = t.threads or max(1, (os.cpu_count() or 2) // world - cfg.data.num_workers)
     torch.set_num_threads(threads)
+    # Fewer threads while other processes keep cores busy: a spinning OpenMP team stalls beside them.
+    gov = governor_for(t.adapt_threads and device.type == "cpu" and world == 1, threads, cfg.data.num_workers,
+                       lambda: loader_worker_pids(stream))
     if t.retain_memory and device.type == "cpu":
         retain_freed_memory()
     chosen = resolve_precision(t.precision, device, t.fused_kernels)  # 'auto' -> bf16 or fp32 for this CPU/GPU
@@ -222,6 +226,8 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
             acc["loss"] += float(loss.detach())
             acc["gn"] += float(gn)
             acc["n"] += 1
+            if gov is not None and (change := gov.step(step + 1)) is not None and rank == 0:
+                (bar.write if bar is not None else print)(change.log_line(gov.cores))
             done = step + 1
             if bar is not None:
                 bar.update(1)
@@ -240,6 +246,8 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
                        "samples_per_s": acc["n"] * t.batch_size / dt, "data_wait_s": wait, "compute_s": dt - wait,
                        "data_wait_frac": wait / dt, "train_s": round(clock0 + _clock() - t_clock, 2)}
                 row.update({k: float(v) for k, v in out.items() if k != "loss" and torch.is_tensor(v) and v.numel() == 1})
+                if gov is not None:
+                    row.update(gov.metrics())
                 if val_due:
                     row["val_loss"] = _validate(model, built.val_sampler, cfg, device, autocast)
                 logger.log(done, row)
