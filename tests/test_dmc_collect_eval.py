@@ -172,3 +172,15 @@ def test_widths_that_cannot_be_told_apart_fail(tmp_path):
     wrong = _write(tmp_path / "wrong", [{"state_dim": 4, "action_dim": 1}])
     with pytest.raises(DatasetError, match="not zero past its recorded width 4"):
         check_store(EpisodeStore(wrong), ["state"])
+
+
+def test_collect_summary_reports_returns_not_success(dataset):
+    from baku.commands.collect import format_summary
+
+    _, summary = dataset
+    text = format_summary(summary)
+    assert "expert return per task" in text and "success" not in text and "%" not in text
+    for t in ("cartpole_balance", "reacher_easy"):
+        r = summary["expert"][t]["mean_return"]
+        line = next(x for x in text.splitlines() if x.strip().startswith(t))
+        assert f"{r:.1f}" in line and f"({r / 1000:.3f})" in line and " 2 episodes" in line

@@ -59,11 +59,18 @@ def format_summary(summary: dict) -> str:
     lines = [f"dataset: {summary['path']} ({summary['episodes']} episodes)",
              f"this run: {summary['frames']} env steps in {summary['wall_s']:.0f} s "
              f"({summary['steps_per_s']:.0f} steps/s incl. rendering)",
-             "expert success per task (kept / attempts):"]
-    for task, s in summary["expert"].items():
-        rate = "n/a" if s["success_rate"] is None else f"{100 * s['success_rate']:.0f}%"
-        ret = f"  mean return {s['mean_return']:.0f}" if "mean_return" in s else ""
-        lines.append(f"  {task:32s} {s['successes']:4d} / {s['attempts']:<4d} {rate}{ret}")
+             ]
+    scored = summary["expert"] and all("mean_return" in s for s in summary["expert"].values())
+    if scored:  # return-scored suites (DMC) keep every episode: a success rate would read 100%
+        lines.append("expert return per task (episodes recorded, mean return, normalized = return / 1000):")
+        for task, s in summary["expert"].items():
+            lines.append(f"  {task:32s} {s['successes']:4d} episodes  mean return {s['mean_return']:7.1f}  "
+                         f"({s['mean_return'] / 1000:.3f})")
+    else:
+        lines.append("expert success per task (kept / attempts):")
+        for task, s in summary["expert"].items():
+            rate = "n/a" if s["success_rate"] is None else f"{100 * s['success_rate']:.0f}%"
+            lines.append(f"  {task:32s} {s['successes']:4d} / {s['attempts']:<4d} {rate}")
     if summary["short"]:
         lines.append("WARNING: gave up before reaching --demos for: " + ", ".join(summary["short"]))
     return "\n".join(lines)
