@@ -146,6 +146,7 @@ def run_demo(dc: DemoConfig) -> dict:
     from baku.train.checkpoint import trained_steps
     from baku.train.loop import train
 
+    check_budget(dc)
     out = Path(dc.out).absolute()
     out.mkdir(parents=True, exist_ok=True)
     data, run_dir, report = out / "data", out / "train", out / "report"
@@ -154,7 +155,6 @@ def run_demo(dc: DemoConfig) -> dict:
     timings["start-up"] = started_s
     ccfg = CollectConfig(suite="metaworld", tasks=dc.tasks, demos=dc.demos, image_size=dc.image_size, out=str(data),
                          workers=dc.workers, render="fast")
-    check_budget(dc)
     collected = _stage("collect demonstrations", timings, lambda: collect(ccfg, progress=dc.progress))
     plan = plan_training(dc, out, time.perf_counter() - t_all + started_s, list(ccfg.tasks),
                          collected.get("steps_per_s", 0.0))
