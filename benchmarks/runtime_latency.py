@@ -1,18 +1,32 @@
 """Batch-1 policy step (checks + history + forward + temporal ensembling), PyTorch vs ONNX Runtime.
 
     flock /tmp/baku-heavy.lock env OMP_NUM_THREADS=2 .venv/bin/python benchmarks/runtime_latency.py --threads 2
+    ... --onnx-variants "1t:threads=1;nospin:spin=0;int8:quantize=int8"    # ONNX Runtime options beside
 
 For each size, one random-weight checkpoint of the real BAKU architecture (latency does not depend on
 the weights) is loaded twice in this process: ``Policy.from_checkpoint(ck)`` (torch, eager,
 inference mode, fp32) and ``Policy.from_checkpoint(ck, runtime="onnx")`` (its export, ONNX Runtime,
-fp32). Each step times ``policy.act(obs)`` of both, in alternating order (so drift in the machine's
-load hits both alike), on the same observation, ``--steps`` times (default 1,000; p99 needs >= 1,000),
-after 20 warm-up steps. Episodes restart every 100 steps (the ensembler then holds its full q chunks).
+fp32), plus one ONNX policy per ``--onnx-variants`` entry (the same export with other session options,
+or an int8 copy, ``baku export --quantize int8``). Every policy acts on the same observation.
+
+Interleaving (the design): whole episodes alternate, not single steps. A round runs one episode of
+``--block`` steps (default 100, the episode length the ensembler is built for) per policy, one policy
+after the other, the order rotated each round (torch first, then onnx first, ...), so drift in the
+machine's load hits every policy alike; the first ``--block-warmup`` steps of each episode (default 5)
+are not timed (they re-enter caches the other runtime evicted, and the ensembler fills up), and rounds
+repeat until each policy has ``--steps`` timed steps (default 1,000; p99 needs >= 1,000). Alternating
+step by step instead measured the two runtimes' interference, not either one: torch's OpenMP threads
+keep spin-waiting after each torch call and take the cores from ONNX Runtime's next call (lead's
+measurement, quiet Xeon AMX, 2 threads: the ONNX step's p50 / p99 was 6.25 / 17.4 ms interleaved step
+by step against 3.5 / 4.75 ms with ONNX Runtime alone; ``session.run`` alone 3.2-3.4 / 4.2-4.4 ms).
+Both runtimes still run in one process, as in ``baku serve``, and an episode of one follows an episode
+of the other, so what is left of that interference shows in the episode's first timed steps.
 
 Sizes: Meta-World (preset metaworld: 1 camera 84x84, no proprio, chunk 10, 4-d actions) and LIBERO
 (preset libero: 2 cameras 128x128, 9-d proprio, chunk 10, 7-d actions). Targets (issue 15): p99 <= 4 ms
 Meta-World-sized and <= 10 ms LIBERO-sized at 2 threads. Writes benchmarks/results/runtime_latency_<t>t.json
-with the machine and the load before and after (benchmarks/machine.py's quiet rule).
+with the design, the machine and the load before and after (benchmarks/machine.py's quiet rule), and
+each variant's largest action difference from torch.
 """
 
 from __future__ import annotations
@@ -48,10 +62,47 @@ def observation(policy, seed: int) -> dict:
     return obs
 
 
-def compare(ck, threads: int, steps: int, warmup: int = 20, no_spin: bool = False) -> dict:
+def parse_variants(spec: str) -> dict[str, dict]:
+    """"name:key=val,key=val;name2:..." -> {name: {key: val}}. Keys: threads (int), spin (0/1), batch (N: a
+    fixed-batch export), fuse (0: no baku.export.fuse), quantize (int8), and ONNX Runtime session config
+    entries by their dotted names (session.set_denormal_as_zero=1)."""
+    out = {}
+    for item in filter(None, (x.strip() for x in spec.split(";"))):
+        name, _, kv = item.partition(":")
+        out[f"onnx_{name.strip()}"] = dict(p.split("=", 1) for p in kv.split(",") if p.strip())
+    return out
+
+
+def onnx_variant(policy, export: Path, threads: int, opts: dict):
+    """An OnnxBackend of the export (or of another export of the policy: ``batch=1`` fixed batch,
+    ``fuse=0`` without baku.export.fuse; or of its int8 copy) with the variant's options."""
+    from baku.export.onnx_export import export_onnx
+    from baku.export.runtime import OnnxBackend
+
+    opts = dict(opts)
+    folder = export
+    batch, fuse = opts.pop("batch", None), opts.pop("fuse", "1") not in ("0", "false")
+    if batch or not fuse:
+        folder = export.parent / f"onnx_b{batch or 'dyn'}_{'fused' if fuse else 'plain'}"
+        if not folder.exists():
+            export_onnx(policy.model, policy.meta, folder, batch=int(batch) if batch else None, fuse=fuse,
+                        log=lambda s: None)
+    q = opts.pop("quantize", None)
+    if q:
+        from baku.export.quantize import quantize_export
+
+        src, folder = folder, folder.parent / f"{folder.name}_{q}"
+        if not folder.exists():
+            quantize_export(src, folder, q, log=lambda s: None)
+    threads = int(opts.pop("threads", threads))
+    spin = opts.pop("spin", "1") not in ("0", "false")
+    return OnnxBackend(folder, threads, spin=spin, session_config=opts or None)
+
+
+def compare(ck, threads: int, steps: int, block: int = 100, block_warmup: int = 5, variants: dict | None = None,
+            no_spin: bool = False) -> dict:
     import torch
 
-    from baku.export.runtime import OnnxBackend
     from baku.policy import Policy
 
     torch.set_num_threads(threads)
@@ -60,29 +111,39 @@ def compare(ck, threads: int, steps: int, warmup: int = 20, no_spin: bool = Fals
     pols = {"torch": Policy.from_checkpoint(ck),
             "onnx": Policy.from_checkpoint(ck, runtime="onnx", threads=threads, export_dir=export)}
     load_s = time.perf_counter() - t0
+    variants = dict(variants or {})
     if no_spin:  # the same export with ONNX Runtime's idle threads yielding instead of spinning
-        pols["onnx_nospin"] = Policy(pols["torch"].model, pols["torch"].meta,
-                                     backend=OnnxBackend(export, threads, spin=False))
+        variants.setdefault("onnx_nospin", {"spin": "0"})
+    for name, opts in variants.items():
+        pols[name] = Policy(pols["torch"].model, pols["torch"].meta,
+                            backend=onnx_variant(pols["torch"], export, threads, opts))
     obs = observation(pols["torch"], 0)
-    ms = {k: [] for k in pols}
-    diff = 0.0
-    for p in pols.values():
-        p.reset(num_envs=1)
-    for i in range(warmup + steps):
-        if i % 100 == 0:
-            for p in pols.values():
-                p.reset()
-        order = list(pols) if i % 2 == 0 else list(pols)[::-1]
-        acts = {}
+    names = list(pols)
+    ms = {k: [] for k in names}
+    first = {}  # each policy's actions over its first episode: the same observations, the same ensembling
+    r = 0
+    while min(len(v) for v in ms.values()) < steps:
+        order = names[r % len(names):] + names[:r % len(names)]
         for k in order:
-            t = time.perf_counter()
-            with torch.inference_mode():
-                acts[k] = pols[k].act(obs)
-            if i >= warmup:
-                ms[k].append((time.perf_counter() - t) * 1e3)
-        diff = max(diff, *(float(np.abs(acts["torch"] - a).max()) for a in acts.values()))
+            p = pols[k]
+            p.reset(num_envs=1)
+            acts = []
+            for i in range(block):
+                t = time.perf_counter()
+                with torch.inference_mode():
+                    a = p.act(obs)
+                dt = (time.perf_counter() - t) * 1e3
+                if i >= block_warmup:
+                    ms[k].append(dt)
+                acts.append(a)
+            first.setdefault(k, np.stack(acts))
+        r += 1
     out = {k: percentiles(v) for k, v in ms.items()}
-    out["max_abs_action_diff"] = diff
+    diffs = {k: float(np.abs(first["torch"] - first[k]).max()) for k in names if k != "torch"}
+    out["max_abs_action_diff"] = diffs["onnx"]
+    out["max_abs_action_diff_by_variant"] = diffs
+    out["episodes_per_policy"] = r
+    out["variants"] = {k: variants.get(k, {}) for k in names if k.startswith("onnx_")}
     out["load_and_export_s"] = round(load_s, 1)
     out["export_mib"] = round(pols["onnx"].backend.net.model_bytes / 2**20, 1)
     return out
@@ -95,13 +156,21 @@ def fmt(x) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--steps", type=int, default=1000, help="timed steps per runtime (>= 1,000 for a p99)")
+    ap.add_argument("--steps", type=int, default=1000, help="timed steps per policy (>= 1,000 for a p99)")
+    ap.add_argument("--block", type=int, default=100, help="steps per episode; episodes of the policies alternate")
+    ap.add_argument("--block-warmup", type=int, default=5, help="untimed first steps of each episode")
     ap.add_argument("--sizes", default="metaworld,libero")
+    ap.add_argument("--onnx-variants", default="",
+                    help="extra ONNX policies, 'name:key=val,...;...' (threads=N, spin=0, batch=1, fuse=0, quantize=int8, "
+                         "session.<entry>=V)")
     ap.add_argument("--no-spin", action="store_true",
                     help="also time the export with ONNX Runtime's spin-waiting off (session.intra_op.allow_spinning=0)")
     ap.add_argument("--out", default="", help="JSON (default benchmarks/results/runtime_latency_<threads>t.json)")
     args = ap.parse_args()
+    if not 0 <= args.block_warmup < args.block:
+        ap.error("--block-warmup must be in [0, --block)")
     out = Path(args.out or f"benchmarks/results/runtime_latency_{args.threads}t.json")
+    variants = parse_variants(args.onnx_variants)
     from baku.serve.random_checkpoint import random_checkpoint
 
     before = load_info()
@@ -111,21 +180,32 @@ def main() -> int:
             size = dict(SIZES[name])
             target = size.pop("target_p99_ms")
             ck = random_checkpoint(Path(tmp) / name, **size)
-            r = {"size": name, "target_p99_ms": target, **compare(ck, args.threads, args.steps, no_spin=args.no_spin)}
+            r = {"size": name, "target_p99_ms": target,
+                 **compare(ck, args.threads, args.steps, args.block, args.block_warmup, variants, args.no_spin)}
             r["onnx_meets_target"] = r["onnx"]["p99_ms"] is not None and r["onnx"]["p99_ms"] <= target
             rows.append(r)
             print(f"{name:9s} torch p50 {r['torch']['median_ms']:6.2f} p99 {fmt(r['torch']['p99_ms']):>6s} ms | "
                   f"onnx p50 {r['onnx']['median_ms']:6.2f} p99 {fmt(r['onnx']['p99_ms']):>6s} ms "
                   f"(target p99 <= {target} ms: {'met' if r['onnx_meets_target'] else 'MISSED'}); "
-                  + (f"onnx no-spin p50 {r['onnx_nospin']['median_ms']:6.2f} p99 {fmt(r['onnx_nospin']['p99_ms'])}; "
-                     if "onnx_nospin" in r else "") +
                   f"max |action diff| {r['max_abs_action_diff']:.1e}", flush=True)
+            for k in r["variants"]:
+                print(f"{'':9s} {k:16s} p50 {r[k]['median_ms']:6.2f} p99 {fmt(r[k]['p99_ms']):>6s} ms "
+                      f"({'no p99' if r[k]['p99_ms'] is None else 'meets' if r[k]['p99_ms'] <= target else 'misses'} the "
+                      f"target); max |action diff| "
+                      f"from torch {r['max_abs_action_diff_by_variant'][k]:.1e}", flush=True)
     header = {"command": f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '')} .venv/bin/python "
-                         f"benchmarks/runtime_latency.py --threads {args.threads} --steps {args.steps}"
+                         f"benchmarks/runtime_latency.py --threads {args.threads} --steps {args.steps} "
+                         f"--block {args.block} --block-warmup {args.block_warmup}"
+                         + (f" --onnx-variants '{args.onnx_variants}'" if args.onnx_variants else "")
                          + (" --no-spin" if args.no_spin else ""),
               "machine": machine_info(), "threads": args.threads, "batch": 1,
               "load": quiet_label(before, load_info(), own_threads=args.threads),
-              "timed": "Policy.act(obs) of one env: observation checks, history, forward, temporal ensembling"}
+              "timed": "Policy.act(obs) of one env: observation checks, history, forward, temporal ensembling",
+              "interleaving": {"unit": "episode", "block_steps": args.block, "untimed_first_steps": args.block_warmup,
+                               "order": "rotated every round (torch, onnx, ... then onnx, ..., torch)",
+                               "process": "all policies in one process",
+                               "why": "step-by-step alternation measured torch's spinning OpenMP threads taking the "
+                                      "cores from ONNX Runtime's next call, not either runtime"}}
     print(f"# {header['machine']['cpu']}, {args.threads} threads: {header['load']['label']}")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"header": header, "rows": rows}, indent=1))

@@ -205,3 +205,59 @@ def test_cli_export_and_lerobot_dispatch(exported, tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
     # the dataset export still parses as before
     assert main(["export", "lerobot", str(tmp_path / "missing"), "--out", str(tmp_path / "lr")]) != 0
+
+
+def test_int8_quantization_is_an_opt_in_copy_with_its_action_difference_recorded(exported, tmp_path, capsys):
+    from baku.cli import main
+    from baku.export.quantize import quantize_export
+
+    folder, pol = exported
+    q = quantize_export(folder, tmp_path / "int8", log=lambda *a: None)
+    md = json.loads((q / "baku_export.json").read_text())
+    fp32 = json.loads((folder / "baku_export.json").read_text())
+    assert md["quantized"]["from_sha256"] == fp32["model_sha256"] != md["model_sha256"]
+    assert "quantized" not in fp32  # the fp32 export is left as it was
+    net = ExportedNetwork(q)  # an ordinary export: the sha256 and graph checks pass
+    ops = {n.op_type for n in __import__("onnx").load(str(q / "model.onnx")).graph.node}
+    assert ops & {"DynamicQuantizeLinear", "MatMulInteger", "DynamicQuantizeMatMul"}, ops
+    ex = dict(np.load(q / "example.npz"))
+    ref = ex.pop("actions")
+    diff = float(np.abs(net.run(ex) - ref).max())
+    assert diff == pytest.approx(md["quantized"]["max_abs_action_diff"]) and diff > 0  # int8 is not fp32
+    with pytest.raises(ExportError, match="already quantized"):
+        quantize_export(q, tmp_path / "again")
+    # the CLI: fp32 checked first, the int8 folder written, its difference printed; no staging left behind
+    assert main(["export", pol.meta["path"], "--out", str(tmp_path / "cli-int8"), "--quantize", "int8", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["quantized"] == "int8" and res["fp32_max_abs_diff"] < 1e-4 and res["max_abs_diff"] > 0
+    assert json.loads((tmp_path / "cli-int8" / "baku_export.json").read_text())["quantized"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cli-int8", "int8"]  # refused: nothing half-written
+
+
+def test_session_config_entries_reach_onnx_runtime(exported):
+    folder, _ = exported
+    net = ExportedNetwork(folder, threads=1, spin=False, session_config={"session.set_denormal_as_zero": "1"})
+    opts = net.session.get_session_options()
+    assert opts.get_session_config_entry("session.set_denormal_as_zero") == "1"
+    assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    assert opts.intra_op_num_threads == 1
+
+
+def test_gelu_and_layernorm_are_fused_for_onnx_runtime(exported, tmp_path):
+    """The GPT trunk's GELU / residual + LayerNorm become ONNX Runtime's fused ops; fuse=False keeps the
+    exporter's primitive nodes; both give the PyTorch actions."""
+    import onnx
+
+    folder, pol = exported
+    md = json.loads((folder / "baku_export.json").read_text())
+    assert md["fusion"]["applied"] and md["fusion"]["ops"].get("FastGelu") == pol.model.cfg.model.n_layer
+    fused = [n.op_type for n in onnx.load(str(folder / "model.onnx")).graph.node]
+    plain_dir = export_onnx(pol.model, pol.meta, tmp_path / "plain", batch=1, log=lambda s: None, fuse=False)
+    plain = [n.op_type for n in onnx.load(str(plain_dir / "model.onnx")).graph.node]
+    assert "FastGelu" in fused and "SkipLayerNormalization" in fused and "Pow" not in fused  # x^3 of tanh-GELU
+    assert "FastGelu" not in plain and plain.count("Pow") == pol.model.cfg.model.n_layer
+    assert len(fused) < len(plain)
+    ex = dict(np.load(folder / "example.npz"))
+    ref = ex.pop("actions")
+    for f in (folder, plain_dir):
+        assert np.abs(ExportedNetwork(f).run(ex) - ref).max() < 1e-4

@@ -106,9 +106,11 @@ def _compare(name: str, want: list, got: list, where: str) -> None:
 class ExportedNetwork:
     """folder: an export folder. threads: ONNX Runtime intra-op threads (0 = its default). spin: let idle
     worker threads spin-wait (ONNX Runtime's default: lowest latency on free cores; False yields the CPU,
-    kinder to other busy processes on a shared machine)."""
+    kinder to other busy processes on a shared machine). session_config: more ONNX Runtime session
+    config entries ({"session.set_denormal_as_zero": "1"}, ...), applied after baku's own."""
 
-    def __init__(self, folder, threads: int = 0, providers: list[str] | None = None, spin: bool = True):
+    def __init__(self, folder, threads: int = 0, providers: list[str] | None = None, spin: bool = True,
+                 session_config: dict[str, str] | None = None):
         self.folder = Path(folder)
         self.meta = md = read_metadata(self.folder)
         ort = import_onnxruntime()
@@ -127,6 +129,8 @@ class ExportedNetwork:
         if not spin:
             opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        for key, value in (session_config or {}).items():
+            opts.add_session_config_entry(str(key), str(value))
         try:
             self.session = ort.InferenceSession(data, opts, providers=providers or ["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types for an unparsable graph

@@ -154,10 +154,12 @@ def example_inputs(specs: list[dict], batch: int, n_instructions: int, seed: int
 
 
 def export_onnx(model: BakuModel, meta: dict, out, batch: int | None = None, deterministic: bool = False,
-                opset: int = OPSET, log=print) -> Path:
+                opset: int = OPSET, log=print, fuse: bool = True) -> Path:
     """Write ``out/model.onnx`` + ``out/baku_export.json`` for a loaded model (weights in place); returns out.
 
     meta: the checkpoint's metadata (read_meta); batch: None = dynamic batch, N = fixed at N.
+    fuse: rewrite GELU and residual-add + LayerNorm patterns into ONNX Runtime's fused operators
+    (``baku.export.fuse``: fp32, checked on the example inputs, recorded as metadata "fusion").
     Written into a temporary sibling folder and renamed, so a failed export leaves nothing half-written.
     """
     from baku import kernels
@@ -203,10 +205,16 @@ def export_onnx(model: BakuModel, meta: dict, out, batch: int | None = None, det
                           f"model.trunk={model.cfg.model.trunk}: {type(root).__name__}: {str(root)[:500]}") from e
     finally:
         kernels.set_enabled(was)
+    fusion = {"applied": False, "reason": "fuse=False"}
+    if fuse:
+        from baku.export.fuse import fuse_graph
+
+        fusion = fuse_graph(tmp / MODEL_NAME, ex, model.cfg.model.n_head, model.cfg.model.hidden_dim)
     seconds = time.perf_counter() - t0
     data = (tmp / MODEL_NAME).read_bytes()
     md = metadata(model, meta, specs, batch, inference, opset, hashlib.sha256(data).hexdigest())
     md["export_seconds"] = round(seconds, 2)
+    md["fusion"] = fusion
     (tmp / META_NAME).write_text(json.dumps(md, indent=1))
     np.savez(tmp / "example.npz", **ex, actions=ref)  # what the exporter's PyTorch graph gave: a self-check
     tmp.chmod(0o755)  # mkdtemp's folder is private; the export is an ordinary folder

@@ -100,9 +100,9 @@ class OnnxBackend:
 
     name = "onnx"
 
-    def __init__(self, folder, threads: int = 0, spin: bool = True):
+    def __init__(self, folder, threads: int = 0, spin: bool = True, session_config: dict | None = None):
         check_runtime("onnx")
-        self.net = ExportedNetwork(folder, threads=threads, spin=spin)
+        self.net = ExportedNetwork(folder, threads=threads, spin=spin, session_config=session_config)
         self.meta = self.net.meta
         self.folder = Path(folder)
 
