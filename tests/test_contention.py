@@ -66,6 +66,18 @@ def test_a_busy_competitor_makes_it_drop_to_one_thread_when_that_is_faster():
     assert g.metrics()["threads"] == 1 and g.metrics()["thread_changes"] == 1
 
 
+def test_a_competitor_starting_mid_window_is_judged_on_a_window_of_its_own():
+    # The window in which it starts holds fast quiet steps: a trial measured against their median
+    # would look slower and be rejected (seen in a real run), so the baseline is the next window.
+    m = Machine({2: 0.2, 1: 0.3}, others=0.0)
+    g = m.governor()
+    m.run(g, 6)
+    m.others, m.step_s = 0.9, {2: 1.0, 1: 0.3}
+    m.run(g, 12)
+    assert g.threads == 1 and len(g.changes) == 1 and g.trials == 1
+    assert g.changes[0].step_s[0] == pytest.approx(1.0)
+
+
 def test_quiet_machine_keeps_the_configured_threads_and_never_tries_another_count():
     m = Machine({2: 0.2, 1: 0.3}, others=0.05)
     g = m.governor()
@@ -190,3 +202,30 @@ def test_config_key_default_and_validation():
     assert apply_overrides(preset("metaworld"), ["train.adapt_threads=false"]).train.adapt_threads is False
     with pytest.raises(ConfigError, match="train.adapt_threads"):
         apply_overrides(preset("metaworld"), ["train.adapt_threads=sometimes"])
+
+
+def test_training_logs_its_threads_and_leaves_the_configured_count(tmp_path):
+    import json
+
+    import torch
+
+    from baku.data.synthetic import make_toy_dataset
+    from baku.train.loop import train
+
+    data = make_toy_dataset(tmp_path / "toy", episodes_per_task=2, image_size=32)
+    before = torch.get_num_threads()
+    try:
+        for adapt in (True, False):
+            cfg = apply_overrides(preset("tiny"), [
+                f"data.path={data}", "train.steps=2", "train.batch_size=4", "train.log_every=1", "train.threads=1",
+                f"train.out_dir={tmp_path}", f"train.run_name=r{adapt}", "train.progress=false",
+                "data.val_fraction=0", "model.n_layer=1", f"train.adapt_threads={adapt}"])
+            rows = [json.loads(x) for x in (train(cfg) / "log.jsonl").read_text().splitlines()]
+            assert len(rows) == 2
+            if adapt:
+                assert all(r["threads"] == 1 and r["thread_changes"] == 0 for r in rows)  # 1 configured: nothing lower
+            else:
+                assert not any("threads" in r for r in rows)
+            assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

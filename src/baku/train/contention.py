@@ -21,9 +21,11 @@ It then *measures* instead of trusting the rule: a trial runs ``trial_steps`` st
 proposed count (the first one after a switch is not timed) and keeps it only if its median step
 time beats the median at the current count over the same window of others' load by ``margin``;
 otherwise it goes back and holds (``hold_s``, doubling after each rejected trial up to
-``hold_max_s``) unless others' load changes by half a core. Going up needs ``up_windows``
-consecutive readings that leave room, so a competitor that pauses for a second does not make it
-flap. The fp32 case beside a ``nice 10`` loop is why the trial exists: there 2 threads stayed
+``hold_max_s``) unless others' load changes by ``release`` cores. Going down needs
+``down_windows`` (2) consecutive readings that ask for it, and the baseline is the last of them:
+the window in which a competitor starts mixes fast quiet steps with stalled ones, and a trial
+measured against it was rejected in a real run. Going up needs ``up_windows`` (3), so a competitor
+that pauses for a few seconds does not make it flap. The fp32 case beside a ``nice 10`` loop is why the trial exists: there 2 threads stayed
 faster (130 vs 116 samples/s) although the rule proposed 1.
 
 Readers and the clock are injectable (tests drive the decisions with synthetic /proc readings).
@@ -118,8 +120,8 @@ class ThreadGovernor:
     """Adapts torch's thread count to the other processes' load; call :meth:`step` after each step."""
 
     def __init__(self, max_threads: int, *, cores: int | None = None, reserved: int = 0, interval: float = 1.5,
-                 slack: float = 0.25, margin: float = 0.05, up_windows: int = 3, trial_steps: int = 4,
-                 hold_s: float = 30.0, hold_max_s: float = 300.0,
+                 slack: float = 0.25, margin: float = 0.05, down_windows: int = 2, up_windows: int = 3,
+                 trial_steps: int = 4, hold_s: float = 10.0, hold_max_s: float = 300.0, release: float = 0.3,
                  read_busy: Callable[[], float | None] | None = None,
                  read_own: Callable[[], float | None] | None = None,
                  clock: Callable[[], float] = time.monotonic,
@@ -128,7 +130,8 @@ class ThreadGovernor:
         self.cores = cores or len(cpus)
         self.max_threads, self.reserved = max(1, max_threads), reserved
         self.interval, self.slack, self.margin = interval, slack, margin
-        self.up_windows, self.trial_steps = up_windows, trial_steps
+        self.down_windows, self.up_windows, self.trial_steps = down_windows, up_windows, trial_steps
+        self.release = release
         self.hold_base, self.hold_max = hold_s, hold_max_s
         self._read_busy = read_busy or (lambda: read_busy_seconds(cpus))
         self._read_own = read_own or read_process_seconds
@@ -147,7 +150,7 @@ class ThreadGovernor:
         self._window: tuple[float, float, float] | None = None  # (clock, busy, own) at the window start
         self._times: list[float] = []  # step times at self.threads in the current window
         self._trial: dict | None = None
-        self._up_votes = 0
+        self._votes = 0  # consecutive readings that asked for the same direction (+ up, - down)
         self._hold_until, self._hold_others, self._hold = -math.inf, 0.0, hold_s
 
     # -- readings ------------------------------------------------------------------------------
@@ -194,14 +197,13 @@ class ThreadGovernor:
         base = list(self._times)
         self._window, self._times = end, []
         want = self.proposal(self.others)
-        held = now < self._hold_until and abs(self.others - self._hold_others) < 0.5
-        if want > self.threads:
-            self._up_votes += 1
-            if self._up_votes < self.up_windows:
-                return None
-        else:
-            self._up_votes = 0
-        if want == self.threads or held:
+        held = now < self._hold_until and abs(self.others - self._hold_others) < self.release
+        if want == self.threads:
+            self._votes = 0
+            return None
+        up = want > self.threads
+        self._votes = (max(self._votes, 0) + 1) if up else (min(self._votes, 0) - 1)
+        if abs(self._votes) < (self.up_windows if up else self.down_windows) or held:
             return None
         self._trial = {"from": self.threads, "to": want, "base": base, "times": [], "skip": 1,
                        "others": self.others}
@@ -218,7 +220,7 @@ class ThreadGovernor:
         tr["times"].append(dt)
         if len(tr["times"]) < self.trial_steps:
             return None
-        self._trial, self._up_votes = None, 0
+        self._trial, self._votes = None, 0
         before, after = statistics.median(tr["base"]), statistics.median(tr["times"])
         if after < before * (1 - self.margin):  # faster: keep it
             self._hold = self.hold_base

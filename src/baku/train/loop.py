@@ -278,6 +278,8 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     finally:
         if bg is not None:
             bg.close()
+        if gov is not None:  # what runs after training in this process gets the configured threads back
+            torch.set_num_threads(gov.max_threads)
         stream.close()
         logger.close()
         if bar is not None:
