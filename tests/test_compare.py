@@ -94,3 +94,20 @@ def test_set_names_its_format():
     assert parse_sets(["rt1:train.lr=1e-3", "rt1:data.history=2"]) == {"rt1": ["train.lr=1e-3", "data.history=2"]}
     with pytest.raises(UserError, match="ARCH:section.key=value"):
         parse_sets(["rt2:train.lr=1"])
+
+
+def test_markdown_names_the_success_rule_and_gives_both_rules():
+    from baku.compare import markdown
+
+    def method(name, last, any_):
+        return {"method": name, "paper": 0.5, "params": 1e6, "steps": 10, "train_s": 5.0, "success": last,
+                "ci95": [last - 0.1, last + 0.1], "metric": "success", "success_rule": "last",
+                "by_rule": {"any": {"rate": any_, "ci95": [any_ - 0.1, any_ + 0.1]},
+                            "last": {"rate": last, "ci95": [last - 0.1, last + 0.1]}}, "overrides": []}
+
+    r = {"suite": "metaworld", "dataset": "d", "steps": 10, "batch_size": 4, "seed": 0, "paper_column": "Meta-World",
+         "methods": [method("BAKU", 0.6, 0.78), method("RT-1", 0.3, 0.41)]}
+    md = markdown(r)
+    assert "Success rule `last`" in md and "rule `any` (95% CI)" in md
+    assert "| BAKU | 0.60 [0.50, 0.70] | 0.78 [0.68, 0.88] |" in md
+    assert "| RT-1 | 0.30 [0.20, 0.40] | 0.41 [0.31, 0.51] |" in md

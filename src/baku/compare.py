@@ -51,7 +51,9 @@ def run_compare(base: Config, out: Path, eval_kw: dict | None, extra: dict[str, 
         if "success" in row:
             ev = json.loads((Path(f"{row['run']}-eval") / "results.json").read_text())
             m.update({"success": row["success"], "ci95": row["ci95"], "episodes": row["episodes"],
-                      "metric": ev.get("metric", "success"),
+                      "metric": ev.get("metric", "success"), "success_rule": ev.get("success_rule"),
+                      "by_rule": {k: {"rate": v["rate"], "ci95": v["ci95"]}
+                                  for k, v in (ev.get("by_rule") or {}).items()},
                       "tasks": {t: {"rate": r["rate"], "ci95": r["ci95"], "episodes": r["episodes"]}
                                 for t, r in ev["tasks"].items()}})
         methods.append(m)
@@ -71,16 +73,36 @@ def _cell(v: dict | None) -> str:
     return "—" if v is None else f"{v['rate']:.2f} [{v['ci95'][0]:.2f}, {v['ci95'][1]:.2f}]"
 
 
+def _rule_text(r: dict) -> tuple[str, list[str]]:
+    """(sentence naming the success rule, the other rules every method also has from the same episodes)."""
+    from baku.eval.outcome import RULE_TEXT
+
+    ev = [m for m in r["methods"] if "success" in m]
+    rules = {m.get("success_rule") for m in ev}
+    if not ev or rules == {None} or ev[0].get("metric", "success") != "success":
+        return "", []
+    if len(rules) > 1:
+        return " Methods were evaluated under different success rules; see each run's results.json.", []
+    rule = rules.pop()
+    others = [k for k in ev[0].get("by_rule", {}) if k != rule and all(k in m.get("by_rule", {}) for m in ev)]
+    text = f" Success rule `{rule}` ({RULE_TEXT.get(rule, rule)})" + (
+        f"; `{'`, `'.join(others)}` from the same episodes in its own column." if others else ".")
+    return text, others
+
+
 def markdown(r: dict) -> str:
     col = r["paper_column"] or "no paper column for this suite"
+    rule_text, others = _rule_text(r)
     lines = [f"BAKU vs. RT-1 vs. MT-ACT on {r['suite']} (dataset `{r['dataset']}`): {r['steps']} steps, batch "
              f"{r['batch_size']}, seed {r['seed']} for every method, evaluated on the same seeds; paper: Table 1, "
-             f"{col}. 95% Wilson intervals.", "",
-             "| method | ours (95% CI) | paper | parameters | steps | train time |", "|---|---|---|---|---|---|"]
+             f"{col}. 95% Wilson intervals.{rule_text}", "",
+             "| method | ours (95% CI) | " + "".join(f"rule `{k}` (95% CI) | " for k in others)
+             + "paper | parameters | steps | train time |", "|---|---|" + "---|" * len(others) + "---|---|---|---|"]
     for m in r["methods"]:
         ours = _cell({"rate": m["success"], "ci95": m["ci95"]}) if "success" in m else "not evaluated"
+        extra = "".join(f"{_cell(m.get('by_rule', {}).get(k))} | " for k in others)
         paper = "—" if m["paper"] is None else f"{m['paper']:.2f}"
-        lines.append(f"| {m['method']} | {ours} | {paper} | {m['params'] / 1e6:.2f}M | {m['steps']} | "
+        lines.append(f"| {m['method']} | {ours} | {extra}{paper} | {m['params'] / 1e6:.2f}M | {m['steps']} | "
                      f"{_duration(m['train_s'])} |")
     tasks = list(dict.fromkeys(t for m in r["methods"] for t in m.get("tasks", {})))
     if tasks:
