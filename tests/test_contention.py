@@ -19,6 +19,7 @@ class Machine:
     def __init__(self, step_s: dict[int, float], others: float):
         self.step_s, self.others = step_s, others
         self.t = self.busy = self.own = 0.0
+        self.n = 0
         self.set_calls: list[int] = []
         self.threads = 2
 
@@ -35,6 +36,9 @@ class Machine:
         changes = []
         for i in range(steps):
             dt = self.step_s[self.threads]
+            if isinstance(dt, list):  # a repeating pattern of step times
+                dt = dt[self.n % len(dt)]
+            self.n += 1
             self.t += dt
             self.own += self.threads * dt
             self.busy += (self.threads + self.others) * dt
@@ -76,6 +80,17 @@ def test_a_competitor_starting_mid_window_is_judged_on_a_window_of_its_own():
     m.run(g, 12)
     assert g.threads == 1 and len(g.changes) == 1 and g.trials == 1
     assert g.changes[0].step_s[0] == pytest.approx(1.0)
+
+
+def test_intermittent_stalls_are_judged_by_throughput_not_by_the_typical_step():
+    # Beside a nice-10 loop the team stalls on some steps: the median 2-thread step (0.15 s) looks
+    # faster than 1 thread's 0.3 s, the mean (0.43 s) is not.
+    m = Machine({2: [0.15, 0.15, 1.0], 1: 0.3}, others=0.5)
+    g = m.governor()
+    m.run(g, 30)
+    assert g.threads == 1 and len(g.changes) == 1
+    before, after = g.changes[0].step_s
+    assert before > after == pytest.approx(0.3)
 
 
 def test_quiet_machine_keeps_the_configured_threads_and_never_tries_another_count():

@@ -17,9 +17,11 @@ process plus its DataLoader workers (``/proc/<pid>/stat``), and derives how many
 processes used meanwhile (an evaluation child of ours counts as other: it competes like any job).
 It proposes ``cores - reserved - ceil(others - slack)`` threads (``reserved``: the data workers'
 cores, already planned by ``train.threads``), never above the configured count, never below 1.
-It then *measures* instead of trusting the rule: a trial runs ``trial_steps`` steps at the
-proposed count (the first one after a switch is not timed) and keeps it only if its median step
-time beats the median at the current count over the same window of others' load by ``margin``;
+It then *measures* instead of trusting the rule: a trial runs at least ``trial_steps`` steps and
+``interval`` seconds at the proposed count (the first step after a switch is not timed) and keeps it
+only if its mean step time beats the mean at the current count over the last window by ``margin``.
+Means, not medians: beside a ``nice 10`` loop the 2-thread team stalls on some steps only, so the
+median step looked fast while the throughput was not (two trials were wrongly rejected that way);
 otherwise it goes back and holds (``hold_s``, doubling after each rejected trial up to
 ``hold_max_s``) unless others' load changes by ``release`` cores. Going down needs
 ``down_windows`` (2) consecutive readings that ask for it, and the baseline is the last of them:
@@ -106,7 +108,7 @@ class Change:
     others: float
     """Cores other processes used in the window that prompted the trial."""
     step_s: tuple[float, float]
-    """Median step time (s) at ``previous`` and at ``threads``."""
+    """Mean step time (s) at ``previous`` and at ``threads``."""
 
     def log_line(self, cores: int) -> str:
         why = (f"other processes use {self.others:.1f} of {cores} cores" if self.threads < self.previous
@@ -218,10 +220,10 @@ class ThreadGovernor:
             tr["skip"] -= 1
             return None
         tr["times"].append(dt)
-        if len(tr["times"]) < self.trial_steps:
+        if len(tr["times"]) < self.trial_steps or sum(tr["times"]) < self.interval:
             return None
         self._trial, self._votes = None, 0
-        before, after = statistics.median(tr["base"]), statistics.median(tr["times"])
+        before, after = statistics.fmean(tr["base"]), statistics.fmean(tr["times"])
         if after < before * (1 - self.margin):  # faster: keep it
             self._hold = self.hold_base
             change = Change(step, tr["from"], tr["to"], tr["others"], (before, after))
