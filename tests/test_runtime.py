@@ -205,3 +205,34 @@ def test_eval_command_with_onnx_runtime(tmp_path, capsys):
     capsys.readouterr()
     for a, b in zip(res["torch"]["episodes_detail"], res["onnx"]["episodes_detail"]):
         assert a["seed"] == b["seed"] and a["length"] == b["length"] and a["success"] == b["success"]
+
+
+def test_latency_benchmark_alternates_whole_episodes(setup, monkeypatch):
+    """benchmarks/runtime_latency.py: every policy runs whole episodes in turn (the first steps of each untimed),
+    the order rotating each round, and the variants' actions are compared with torch's."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import runtime_latency as rl
+    finally:
+        sys.path.pop(0)
+    ck, export, _ = setup
+    assert rl.parse_variants("1t:threads=1;d:session.set_denormal_as_zero=1") == {
+        "onnx_1t": {"threads": "1"}, "onnx_d": {"session.set_denormal_as_zero": "1"}}
+    calls = []
+    real_act = Policy.act
+
+    def act(self, obs, *a, **k):
+        calls.append(self.runtime + ("-1t" if getattr(self.backend, "net", None) is not None
+                                     and self.backend.net.session.get_session_options().intra_op_num_threads == 1
+                                     else ""))
+        return real_act(self, obs, *a, **k)
+
+    monkeypatch.setattr(Policy, "act", act)
+    monkeypatch.setattr(rl, "observation", lambda pol, seed: _obs(1, seed))
+    # the benchmark's export folder (next to the checkpoint's run) is this module's: reused, not re-exported
+    out = rl.compare(ck, threads=2, steps=6, block=4, block_warmup=1, variants=rl.parse_variants("1t:threads=1"))
+    assert out["episodes_per_policy"] == 2 and all(out[k]["n"] == 6 for k in ("torch", "onnx", "onnx_1t"))
+    runs = [calls[i] for i in range(0, len(calls), 4)]  # one entry per episode
+    assert all(len(set(calls[i:i + 4])) == 1 for i in range(0, len(calls), 4))  # an episode is one policy's
+    assert runs == ["torch", "onnx", "onnx-1t", "onnx", "onnx-1t", "torch"]  # rotated order each round
+    assert out["max_abs_action_diff"] < 1e-4 and out["max_abs_action_diff_by_variant"]["onnx_1t"] < 1e-4
