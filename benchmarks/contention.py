@@ -19,7 +19,9 @@ one process and interleaved (the order alternates by round):
   cell's when none);
 - ``fixed 1``: 1 thread, the best a fixed choice can do under load.
 
-Each cell runs ``--seconds`` of steps after one untimed warm-up step. The table gives samples/s and
+Each cell runs ``--seconds`` of steps after one untimed warm-up step. The committed JSONs are from
+``--seconds 6``: too short for the adaptive cell to finish its trial where stalled steps take 1.5 s
+(fp32 beside a normal-priority loop); use 12 or more for the onset-included figure. The table gives samples/s and
 the fraction of ``fixed 2`` quiet (the item's target: adaptive keeps >= 40% with one competitor).
 """
 
