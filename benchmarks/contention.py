@@ -28,7 +28,6 @@ the fraction of ``fixed 2`` quiet (the item's target: adaptive keeps >= 40% with
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import subprocess
@@ -45,7 +44,7 @@ from baku.train.loader import BatchStream
 from baku.train.memory import retain_freed_memory
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import load_info, machine_info, quiet_label  # noqa: E402
+from machine import load_info, machine_info, quiet_label, write_result  # noqa: E402
 from train_throughput import CONFIGS, make_data, setup, step_fn  # noqa: E402
 
 LOADS = {"quiet": None, "nice10": 10, "nice0": 0}
@@ -173,10 +172,7 @@ def main():
         extra = (f"{s['steady_samples_per_s']}, {s['final_threads']}" if s["variant"] == "adaptive" else "")
         print(f"| {s['precision']} | {s['load']} | {s['variant']} | {s['samples_per_s']} | "
               f"{100 * s['of_fixed2_quiet']:.0f}% | {extra} |")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=2))
-    print(f"wrote {out}")
+    write_result(args.out, res)
 
 
 if __name__ == "__main__":

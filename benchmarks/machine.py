@@ -146,3 +146,14 @@ if __name__ == "__main__":
 
     b = load_info()
     print(json.dumps({"machine": machine_info(), "load": quiet_label(b, load_info(), 0)}, indent=1))
+
+
+def write_result(out, record: dict, indent: int = 2) -> None:
+    """Write a benchmark's JSON record to ``out`` (creating its folder) and say where."""
+    import json
+    from pathlib import Path
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=indent))
+    print(f"wrote {out}")

@@ -32,7 +32,6 @@ each variant's largest action difference from torch.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -42,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import load_info, machine_info, percentiles, quiet_label  # noqa: E402
+from machine import load_info, machine_info, percentiles, quiet_label, write_result  # noqa: E402
 
 SIZES = {
     "metaworld": dict(preset_name="metaworld", cameras=["corner"], image_size=84, proprio_dim=4, action_dim=4,
@@ -207,9 +206,7 @@ def main() -> int:
                                "why": "step-by-step alternation measured torch's spinning OpenMP threads taking the "
                                       "cores from ONNX Runtime's next call, not either runtime"}}
     print(f"# {header['machine']['cpu']}, {args.threads} threads: {header['load']['label']}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"header": header, "rows": rows}, indent=1))
-    print(f"wrote {out}")
+    write_result(out, {"header": header, "rows": rows}, indent=1)
     return 0
 
 

@@ -28,7 +28,6 @@ writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -40,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import load_info, machine_info, percentiles, quiet_label  # noqa: E402
+from machine import load_info, machine_info, percentiles, quiet_label, write_result  # noqa: E402
 
 MODELS = {
     "metaworld": dict(preset_name="metaworld", cameras=["corner"], image_size=84, proprio_dim=4, action_dim=4,
@@ -161,9 +160,7 @@ def main() -> int:
     info["load"] = quiet_label(before, load_info(), own_threads=args.threads + 1)  # server + this client process
     print(f"# {info['load']['label']}")
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({**info, "results": rows}, indent=1))
-    print(f"wrote {out}")
+    write_result(out, {**info, "results": rows}, indent=1)
     return 0
 
 

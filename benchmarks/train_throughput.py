@@ -31,7 +31,6 @@ machine (CPU model, bf16/AMX flags) and the load before and after.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -52,7 +51,7 @@ from baku.train.memory import retain_freed_memory
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import authors_step  # noqa: E402
-from machine import load_info, machine_info, quiet_label  # noqa: E402
+from machine import load_info, machine_info, quiet_label, write_result  # noqa: E402
 
 CONFIGS = {
     "metaworld": dict(preset="metaworld", cams=1, size=84, proprio=0, action=4),
@@ -264,10 +263,7 @@ def main():
     for name, ratios in res["ratios"].items():
         for k, x in ratios.items():
             print(f"{name}: {k} = {x}x")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=2))
-    print(f"wrote {out}")
+    write_result(args.out, res)
 
 
 if __name__ == "__main__":
