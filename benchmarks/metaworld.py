@@ -56,6 +56,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="success rule; 'last' runs every episode to its horizon and reports both rules")
     ap.add_argument("--work", default="benchmarks/.work/metaworld", help="datasets and runs")
     ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--name", default=None,
+                    help="result file benchmarks/results/metaworld-<name>.json (default: the variant)")
+    ap.add_argument("--minutes", type=float, default=0.0,
+                    help="training-clock budget (train.time_limit_min): training stops there, --steps is the cap")
     ap.add_argument("overrides", nargs="*", help="extra training overrides (section.key=value)")
     a = ap.parse_args(argv)
 
@@ -83,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
             f"train.out_dir={work / 'runs'}", f"train.run_name={run_name}", f"train.save_every={max(1000, steps // 5)}"]
     if obs == "state":
         over += ["data.obs=state"]
+    if a.minutes:
+        over += [f"train.time_limit_min={a.minutes:g}"]
     cfg = apply_overrides(preset("metaworld"), over + list(a.overrides))
     run_dir = work / "runs" / run_name
     done = trained_steps(run_dir)
@@ -90,10 +96,13 @@ def main(argv: list[str] | None = None) -> int:
     if done < steps:
         train(cfg, resume=str(run_dir) if done else None)
     t_train = time.perf_counter() - t0
+    reached, clock_s = trained_steps(run_dir), training_clock_s(run_dir)
     policy = Policy.from_checkpoint(run_dir)
     res = evaluate_policy(policy, EvalConfig(episodes=a.episodes, workers=a.workers, videos=0, success=a.success))
-    out = {**header, "tasks": list(res["tasks"]), "demos_per_task": a.demos, "observation": obs, "steps": steps,
-           "batch_size": a.batch_size, "collect_s": t_collect, "train_s": t_train, "eval_s": res["timing"]["wall_s"],
+    out = {**header, "tasks": list(res["tasks"]), "demos_per_task": a.demos, "observation": obs, "steps": reached,
+           "steps_requested": steps, "time_limit_min": a.minutes,
+           "batch_size": a.batch_size, "collect_s": t_collect, "train_s": t_train,
+           "train_clock_s": clock_s, "eval_s": res["timing"]["wall_s"],
            "expert_success": {t: s["success_rate"] for t, s in col["expert"].items()},
            "results": {t: {k: r[k] for k in ("successes", "episodes", "rate", "ci95")} for t, r in res["tasks"].items()},
            "mean": res["mean"], "success_rule": a.success,
@@ -105,11 +114,21 @@ def main(argv: list[str] | None = None) -> int:
            "load": quiet_label(before, load_info(),
                                own_threads=max(cfg.train.threads or os.cpu_count() or 1, a.workers))}
     Path(a.out).mkdir(parents=True, exist_ok=True)
-    path = Path(a.out) / f"metaworld-{a.variant}.json"
+    path = Path(a.out) / f"metaworld-{a.name or a.variant}.json"
     path.write_text(json.dumps(out, indent=1))
     print(table(out))
     print(f"wrote {path}")
     return 0
+
+
+def training_clock_s(run_dir: Path) -> float:
+    """The run's own training clock (``train_s`` in log.jsonl, continued across resumes), 0 if not logged."""
+    last = 0.0
+    log = run_dir / "log.jsonl"
+    for line in log.read_text().splitlines() if log.exists() else []:
+        rec = json.loads(line)
+        last = rec.get("train_s", last)
+    return float(last)
 
 
 def table(out: dict) -> str:
@@ -120,7 +139,7 @@ def table(out: dict) -> str:
     lines.append(f"| **mean** | **{m['rate']:.3f}** | {m['ci95'][0]:.2f}-{m['ci95'][1]:.2f} |")
     lines.append(f"\n{out['variant']}: {out['observation']}, {len(out['tasks'])} tasks, {out['demos_per_task']} demos, "
                  f"{out['steps']} steps x batch {out['batch_size']}; collect {out['collect_s']:.0f} s, train "
-                 f"{out['train_s']:.0f} s, eval {out['eval_s']:.0f} s (paper, pixels, 600k steps: 0.79)")
+                 f"{out.get('train_clock_s') or out['train_s']:.0f} s, eval {out['eval_s']:.0f} s (paper, pixels, 600k steps: 0.79)")
     return "\n".join(lines)
 
 
