@@ -137,6 +137,37 @@ def test_eval_reports_normalized_return(run, tmp_path):
     assert saved["tasks"]["reacher_easy"]["mean_return"] == pytest.approx(t["mean_return"])
 
 
+def test_eval_videos_of_a_state_policy(run, tmp_path):
+    """A state policy's recorded episodes render for the video only: same returns as without videos, one
+    frame per step plus the reset, frames that move, a name carrying the return; unrecorded episodes
+    never render."""
+    import imageio.v2 as imageio
+
+    from baku.eval.runner import evaluate_checkpoint
+    from baku.eval.workers import EnvHost
+    from baku.train.checkpoint import resolve
+
+    kw = dict(tasks="reacher_easy", episodes=2, workers=0, horizon=12, progress=False)
+    plain = evaluate_checkpoint(resolve(run), out=tmp_path / "plain", videos=0, **kw)
+    shot = evaluate_checkpoint(resolve(run), out=tmp_path / "shot", videos=1, video_size=64, **kw)
+    rows = [r for r in shot["tasks"]["reacher_easy"]["episodes_detail"]]
+    assert [r["return"] for r in rows] == [r["return"] for r in plain["tasks"]["reacher_easy"]["episodes_detail"]]
+    assert not (tmp_path / "plain" / "videos").exists()
+    files = sorted((tmp_path / "shot" / "videos").glob("*.mp4"))
+    assert [f.name for f in files] == [f"reacher_easy_ep00_return{rows[0]['return']:.0f}.mp4"]
+    with imageio.get_reader(files[0]) as reader:
+        frames = np.stack([f for f in reader])
+    assert frames.shape[0] == 13 and frames.shape[1] == frames.shape[2] == 256  # 64 px upscaled x4
+    assert np.abs(frames[0].astype(int) - frames[-1].astype(int)).mean() > 0.5  # the arm moved
+
+    host = EnvHost("dmc", 0, "fast", None, images=False, video_size=48)
+    (_, quiet, _, _), = host.handle([("reset", 0, "reacher_easy", 5)])
+    (_, filmed, _, _), = host.handle([("reset", 0, "reacher_easy", 5, True)])
+    host.close()
+    assert quiet["images"] == {} and [v.shape for v in filmed["images"].values()] == [(48, 48, 3)]
+    assert np.array_equal(quiet["state"], filmed["state"])
+
+
 def test_t_interval():
     from baku.eval.stats import summarize_returns, t975
 

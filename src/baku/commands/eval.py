@@ -38,7 +38,9 @@ def add_parser(sub) -> None:
                                                            "(0 = in this process)")
     p.add_argument("--envs", type=int, default=0, help="parallel envs in all (default: min(episodes, 10); LIBERO: "
                                                        "one per worker)")
-    p.add_argument("--videos", type=int, default=2, help="episodes per task saved as MP4")
+    p.add_argument("--videos", type=int, default=2, help="episodes per task saved as MP4 (state policies: "
+                                                         "only these episodes render)")
+    p.add_argument("--video-size", type=int, default=128, help="a state policy's video frames, pixels per side")
     p.add_argument("--horizon", type=int, default=0, help="episode length for every task (default: per task, "
                                                           "Meta-World 125 or 175)")
     p.add_argument("--success", choices=["any", "last"], default="any",
@@ -116,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
         policy = policy_from_args(args, threads=args.threads or (1 if args.workers else 0))
     cfg = EvalConfig(tasks=args.tasks, episodes=args.episodes, workers=args.workers, envs=args.envs,
                      horizon=args.horizon, success=args.success, videos=args.videos, seed_offset=args.seed_offset,
+                     video_size=args.video_size,
                      threads=args.threads, out=str(out), progress=not args.no_progress, ensemble=args.ensemble,
                      dataset=args.dataset, shard=shard, exact=args.exact)
     try:

@@ -7,7 +7,8 @@ Layout::
                          ``settings`` and ``weights_sha256`` identify the run, as ``baku eval merge`` checks)
       results.md         per-task success with 95% Wilson intervals, the suite mean, the protocol
       success.png        per-task success bars with interval whiskers, the mean as a line
-      videos/<task>_ep<k>_<success|failure>.mp4   one file per episode (the first few of each task)
+      videos/<task>_ep<k>_<success|failure>.mp4   one file per episode (the first few of each task;
+                                                  return-scored suites: <task>_ep<k>_return<R>.mp4)
 
 Plots use matplotlib's Agg backend (no display needed).
 """
@@ -25,8 +26,10 @@ import numpy as np
 class VideoWriter:
     """Writes one MP4 per episode from uint8[H, W, 3] frames, upscaled for viewing."""
 
-    def __init__(self, folder: str | os.PathLike, fps: float = 30.0, min_size: int = 256):
+    def __init__(self, folder: str | os.PathLike, fps: float = 30.0, min_size: int = 256, score: bool = False):
         self.folder, self.fps, self.min_size = Path(folder), float(fps), min_size
+        self.score = score
+        """Return-scored suites (DMC) name a file by its episode return, not success/failure."""
 
     def _scale(self, size: int) -> int:
         # Integer upscaling keeps pixels sharp; H.264 wants sides divisible by 16.
@@ -35,11 +38,12 @@ class VideoWriter:
                 return k
         return max(1, -(-self.min_size // size))
 
-    def write(self, task: str, episode: int, success: bool, frames: list[np.ndarray]) -> str:
+    def write(self, task: str, episode: int, success: bool, frames: list[np.ndarray], score: float = 0.0) -> str:
         import imageio.v2 as imageio
 
         self.folder.mkdir(parents=True, exist_ok=True)
-        path = self.folder / f"{task}_ep{episode:02d}_{'success' if success else 'failure'}.mp4"
+        tag = f"return{score:.0f}" if self.score else ("success" if success else "failure")
+        path = self.folder / f"{task}_ep{episode:02d}_{tag}.mp4"
         k = self._scale(frames[0].shape[0])
         tmp = path.with_name(f".{path.stem}.tmp.mp4")
         with imageio.get_writer(tmp, fps=self.fps, codec="libx264", quality=7, macro_block_size=1,

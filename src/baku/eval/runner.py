@@ -83,7 +83,10 @@ class EvalConfig:
     """'any' (success at any step, episode ends there) or 'last' (success at the final step; every episode
     runs to its horizon and both rules are reported). See ``baku.eval.outcome``."""
     videos: int = 2
-    """Episodes per task saved as MP4 (the first ones; needs ``out``)."""
+    """Episodes per task saved as MP4 (the first ones; needs ``out``). A state policy's recorded episodes
+    are rendered for the video alone (at ``video_size``); its other episodes never render."""
+    video_size: int = 128
+    """Side of a state policy's video frames (pixel policies' videos show the camera they see)."""
     seed_offset: int = 0
     threads: int = 0
     """Torch threads for inference (0 = 1 when workers render in other processes, else all cores)."""
@@ -257,13 +260,13 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     if cfg.ensemble:
         policy.mode = cfg.ensemble
     policy.reset(num_envs=n_slots)
-    # State policies need no images: skip rendering (and videos) entirely.
+    # State policies need no images: only their recorded episodes render, for the video.
     images = bool(policy.model.cameras)
-    args = (p["suite"], p["image_size"], p["render"], p["camera"], images)
+    args = (p["suite"], p["image_size"], p["render"], p["camera"], images, cfg.video_size)
     groups = [list(range(n_slots))] if n_workers <= 1 else [list(range(n_slots))[i::n_workers]
                                                              for i in range(n_workers)]
-    videos = VideoWriter(Path(cfg.out) / "videos", fps=min(30.0, policy.spec.fps or 30.0)) if cfg.out and \
-        cfg.videos > 0 and images else None
+    videos = VideoWriter(Path(cfg.out) / "videos", fps=min(30.0, policy.spec.fps or 30.0),
+                         score=p["metric"] == "return") if cfg.out and cfg.videos > 0 else None
     workers: list = []
     results: dict[str, list[dict]] = {t: [] for t in p["tasks"]}
     queue = list(reversed(jobs))
@@ -290,7 +293,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
             if goals is not None:  # the episode's demonstration, drawn from its evaluation seed
                 slot_job[slot]["goal_episode"] = goals.reset(slot, task, seed=seed)
             policy.reset(env_ids=[slot])
-            return ("reset", slot, task, seed)
+            return ("reset", slot, task, seed, slot_job[slot]["video"])
 
         shown = [0.0]
 
@@ -339,8 +342,8 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                     act_slots.append(slot)
                     act_obs.append(obs)
                 if act_slots:
-                    batch = {"images": {k: np.stack([o["images"][k] for o in act_obs]) for k in act_obs[0]["images"]},
-                             # (an empty dict for state policies)
+                    batch = {"images": {k: np.stack([o["images"][k] for o in act_obs]) for k in act_obs[0]["images"]}
+                             if images else {},  # a state policy's video frames are not its input
                              "proprio": np.stack([o["proprio"] for o in act_obs]),
                              "state": np.stack([o["state"] for o in act_obs]),
                              "instruction": [o["instruction"] for o in act_obs]}
@@ -413,7 +416,7 @@ def _finish(j: dict, results: dict, videos) -> None:
     if "goal_episode" in j:
         row["goal_episode"] = j["goal_episode"]
     if j["video"] and videos is not None and j["frames"]:
-        row["video"] = videos.write(j["task"], j["k"], bool(success), j["frames"])
+        row["video"] = videos.write(j["task"], j["k"], bool(success), j["frames"], score=j["return"])
     results[j["task"]].append(row)
 
 

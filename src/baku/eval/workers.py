@@ -5,7 +5,9 @@ worker carries commands for all of its slots, one reply carries their observatio
 With several workers the runner pipelines them (worker A renders while the policy acts
 for worker B's slots), which is where parallelism pays on a small machine.
 
-Commands (per slot): ``("reset", slot, task, seed)`` or ``("step", slot, action float32[A])``.
+Commands (per slot): ``("reset", slot, task, seed[, record])`` or ``("step", slot, action float32[A])``.
+``record`` (default False) asks a host of a state policy (``images=False``) to render that episode anyway,
+at ``video_size``, for its video; the policy never sees those frames.
 Reply (per slot): ``(slot, obs, success, reward)`` with ``obs`` one env's observation dict (``reward``: the
 step's ``info["reward"]``, 0 for a reset; return-scored suites such as DMC sum it).
 """
@@ -23,13 +25,16 @@ import numpy as np
 class EnvHost:
     """Envs of one worker, one per slot, rebuilt when a slot moves to another task."""
 
-    def __init__(self, suite: str, image_size: int, render: str, camera: str | None, images: bool = True):
+    def __init__(self, suite: str, image_size: int, render: str, camera: str | None, images: bool = True,
+                 video_size: int = 0):
         from baku.suites import get_suite
 
         self.suite = get_suite(suite)
         self.image_size, self.render, self.camera, self.images = image_size, render, camera, images
+        self.video_size = int(video_size or image_size)
         self.envs: dict[int, Any] = {}
-        self.tasks: dict[int, str] = {}
+        self.tasks: dict[int, tuple[str, bool]] = {}
+        """slot -> (task, renders): a state policy's slot is rebuilt rendering for a recorded episode."""
 
     def handle(self, commands: list[tuple]) -> list[tuple[int, dict, bool, float]]:
         out = []
@@ -37,12 +42,14 @@ class EnvHost:
             kind, slot = cmd[0], cmd[1]
             if kind == "reset":
                 task, seed = cmd[2], cmd[3]
-                if self.tasks.get(slot) != task:
+                renders = self.images or (len(cmd) > 4 and bool(cmd[4]))
+                if self.tasks.get(slot) != (task, renders):
                     if slot in self.envs:
                         self.envs[slot].close()
-                    self.envs[slot] = self.suite.make_env(task, image_size=self.image_size, render=self.render,
-                                                          camera=self.camera, images=self.images)
-                    self.tasks[slot] = task
+                    size = self.image_size if self.images else self.video_size
+                    self.envs[slot] = self.suite.make_env(task, image_size=size, render=self.render,
+                                                          camera=self.camera, images=renders)
+                    self.tasks[slot] = (task, renders)
                 out.append((slot, self.envs[slot].reset(seed), False, 0.0))
             elif kind == "step":
                 obs, ok, info = self.envs[slot].step(np.asarray(cmd[2], dtype=np.float32))
