@@ -257,11 +257,11 @@ class FakePolicy:
 
 @pytest.fixture
 def fakesim(monkeypatch):
-    from baku.eval import runner
+    from baku.eval import plan
     from baku.suites import base
 
     monkeypatch.setitem(base._SUITES, "fakesim", FakeSuite)
-    monkeypatch.setattr(runner, "SIMULATED", (*runner.SIMULATED, "fakesim"))
+    monkeypatch.setattr(plan, "SIMULATED", (*plan.SIMULATED, "fakesim"))
     FakeEnv.live = FakeEnv.most_live = 0
 
 

@@ -87,11 +87,11 @@ class ScriptedPolicy:
 
 @pytest.fixture
 def scripted(monkeypatch):
-    from baku.eval import runner
+    from baku.eval import plan
     from baku.suites import base
 
     monkeypatch.setitem(base._SUITES, "scripted", ScriptedSuite)
-    monkeypatch.setattr(runner, "SIMULATED", (*runner.SIMULATED, "scripted"))
+    monkeypatch.setattr(plan, "SIMULATED", (*plan.SIMULATED, "scripted"))
     return ScriptedPolicy()
 
 
