@@ -71,6 +71,8 @@ def machine_info() -> dict:
     except ImportError:  # the client-only environment has no torch
         info["torch"] = None
     info["omp_num_threads"] = os.environ.get("OMP_NUM_THREADS")
+    # set to AVX512_CORE, oneDNN runs as on an AVX-512 CPU without bf16/AMX (docs/performance.md)
+    info["onednn_max_cpu_isa"] = os.environ.get("ONEDNN_MAX_CPU_ISA")
     info["source"] = source_info()
     return info
 
