@@ -16,9 +16,10 @@ proprio; batch 64) it writes a dataset to the baku store, then alternates, in on
   and with the assembly added.
 - baku's own paths, each reading real batches through the trainer's prefetching loader (uint8
   store, SDPA, the reordered stem, one encoder call for all views, the config's own block size):
-  ``baku fp32, NCHW`` (per-tensor AdamW), ``baku fp32 + channels_last`` (fused AdamW), ``baku bf16
-  + channels_last`` with PyTorch layers and with the fused kernels of baku.kernels (what `baku
-  train` runs on a CPU with native bf16). Precision is set explicitly for every variant.
+  ``baku fp32, NCHW`` (per-tensor AdamW), ``baku fp32 + channels_last`` (fused AdamW) without and with
+  the fused kernels of baku.kernels (what `baku train` runs on a CPU without native bf16), ``baku bf16
+  + channels_last`` with PyTorch layers and with the fused kernels (what it runs on a CPU with native
+  bf16). Precision is set explicitly for every variant; the JSON names the one `baku train` picks here.
 
 All variants run with the retained heap of ``baku.train.memory`` (process-wide; the authors'
 code does not set it, and it helps their step too: ``--release-memory`` for glibc's default).
@@ -62,10 +63,22 @@ AUTHORS_CAMS = ["pixels", "pixels_egocentric"]  # their pixel keys, in order
 VARIANTS = {  # baku's paths: name: (precision, channels_last, fused kernels)
     "baku fp32, NCHW": ("fp32", False, False),
     "baku fp32 + channels_last": ("fp32", True, False),
+    "baku fp32 + channels_last + fused kernels": ("fp32", True, True),
     "baku bf16 + channels_last, PyTorch layers": ("bf16", True, False),
     "baku bf16 + channels_last + fused kernels": ("bf16", True, True),
 }
 DEFAULT_BF16 = "baku bf16 + channels_last + fused kernels"
+DEFAULT_FP32 = "baku fp32 + channels_last + fused kernels"
+
+
+def default_variant() -> tuple[str, str]:
+    """The variant ``baku train`` runs here (train.precision=auto) and why: bf16 + fused kernels on a CPU
+    that multiplies bf16 natively, fp32 + fused kernels elsewhere (an ONEDNN_MAX_CPU_ISA below
+    AVX512_CORE_BF16 counts as none: the emulated no-bf16 mode)."""
+    from baku.train.precision import resolve_precision
+
+    p = resolve_precision("auto")
+    return (DEFAULT_BF16 if p.precision == "bf16" else DEFAULT_FP32), p.reason
 
 
 def make_data(root: Path, c: dict, episodes: int = 24, T: int = 120) -> tuple[Path, dict, dict]:
@@ -171,13 +184,14 @@ def run(args) -> dict:
         variants = {v: x for v, x in VARIANTS.items() if not x[2]}
     before = load_info()
     peaks = {"fp32": peak_gflops(torch.float32), "bf16": peak_gflops(torch.bfloat16)}
+    default, why = default_variant()
     results = {"command": " ".join([f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '')}",
                                     Path(sys.executable).name, *sys.argv]),
                "machine": {**machine_info(), "threads": args.threads,
                            "peak_gflops": {k: round(v, 1) for k, v in peaks.items()}},
                "steps_per_round": args.steps, "rounds": args.rounds, "retained_heap": not args.release_memory,
                "fused_kernels_unavailable": None if kernels.load() is not None else kernels.unavailable_reason(),
-               "rows": [], "ratios": {}}
+               "default_variant": default, "default_reason": why, "rows": [], "ratios": {}}
     names = [AUTHORS, *variants]
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.configs:
@@ -253,6 +267,7 @@ def main():
     res = run(args)
     print(f"machine: {res['machine']['cpu']}, native bf16 {res['machine']['native_bf16']}, "
           f"{args.threads} threads; {res['load']['label']}")
+    print(f"default here (baku train, train.precision=auto): {res['default_variant']} ({res['default_reason']})")
     print("| config | variant | samples/s | data wait | GFLOP/sample | of peak |")
     print("|---|---|---|---|---|---|")
     for r in res["rows"]:
