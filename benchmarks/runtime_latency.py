@@ -7,7 +7,9 @@ For each size, one random-weight checkpoint of the real BAKU architecture (laten
 the weights) is loaded twice in this process: ``Policy.from_checkpoint(ck)`` (torch, eager,
 inference mode, fp32) and ``Policy.from_checkpoint(ck, runtime="onnx")`` (its export, ONNX Runtime,
 fp32), plus one ONNX policy per ``--onnx-variants`` entry (the same export with other session options,
-or an int8 copy, ``baku export --quantize int8``). Every policy acts on the same observation.
+or an int8 copy, ``baku export --quantize int8``), and with ``--local`` the torch-free runner of the client
+package (``baku_client.runner.LocalPolicy``: numpy + onnxruntime, its own history and ensembling) on the
+same export. Every policy acts on the same observation.
 
 Interleaving (the design): whole episodes alternate, not single steps. A round runs one episode of
 ``--block`` steps (default 100, the episode length the ensembler is built for) per policy, one policy
@@ -99,7 +101,7 @@ def onnx_variant(policy, export: Path, threads: int, opts: dict):
 
 
 def compare(ck, threads: int, steps: int, block: int = 100, block_warmup: int = 5, variants: dict | None = None,
-            no_spin: bool = False) -> dict:
+            no_spin: bool = False, local: bool = False) -> dict:
     import torch
 
     from baku.policy import Policy
@@ -116,6 +118,10 @@ def compare(ck, threads: int, steps: int, block: int = 100, block_warmup: int = 
     for name, opts in variants.items():
         pols[name] = Policy(pols["torch"].model, pols["torch"].meta,
                             backend=onnx_variant(pols["torch"], export, threads, opts))
+    if local:  # the torch-free runner a robot computer uses (numpy + onnxruntime), on the same export
+        from baku_client.runner import LocalPolicy
+
+        pols["local"] = LocalPolicy(export, threads=threads)
     obs = observation(pols["torch"], 0)
     names = list(pols)
     ms = {k: [] for k in names}
@@ -164,6 +170,8 @@ def main() -> int:
                          "session.<entry>=V)")
     ap.add_argument("--no-spin", action="store_true",
                     help="also time the export with ONNX Runtime's spin-waiting off (session.intra_op.allow_spinning=0)")
+    ap.add_argument("--local", action="store_true",
+                    help="also time baku_client.runner.LocalPolicy (torch-free, numpy + onnxruntime) on the same export")
     ap.add_argument("--out", default="", help="JSON (default benchmarks/results/runtime_latency_<threads>t.json)")
     args = ap.parse_args()
     if not 0 <= args.block_warmup < args.block:
@@ -180,14 +188,15 @@ def main() -> int:
             target = size.pop("target_p99_ms")
             ck = random_checkpoint(Path(tmp) / name, **size)
             r = {"size": name, "target_p99_ms": target,
-                 **compare(ck, args.threads, args.steps, args.block, args.block_warmup, variants, args.no_spin)}
+                 **compare(ck, args.threads, args.steps, args.block, args.block_warmup, variants, args.no_spin,
+                         args.local)}
             r["onnx_meets_target"] = r["onnx"]["p99_ms"] is not None and r["onnx"]["p99_ms"] <= target
             rows.append(r)
             print(f"{name:9s} torch p50 {r['torch']['median_ms']:6.2f} p99 {fmt(r['torch']['p99_ms']):>6s} ms | "
                   f"onnx p50 {r['onnx']['median_ms']:6.2f} p99 {fmt(r['onnx']['p99_ms']):>6s} ms "
                   f"(target p99 <= {target} ms: {'met' if r['onnx_meets_target'] else 'MISSED'}); "
                   f"max |action diff| {r['max_abs_action_diff']:.1e}", flush=True)
-            for k in r["variants"]:
+            for k in [*r["variants"], *(["local"] if args.local else [])]:
                 print(f"{'':9s} {k:16s} p50 {r[k]['median_ms']:6.2f} p99 {fmt(r[k]['p99_ms']):>6s} ms "
                       f"({'no p99' if r[k]['p99_ms'] is None else 'meets' if r[k]['p99_ms'] <= target else 'misses'} the "
                       f"target); max |action diff| "
@@ -196,7 +205,7 @@ def main() -> int:
                          f"benchmarks/runtime_latency.py --threads {args.threads} --steps {args.steps} "
                          f"--block {args.block} --block-warmup {args.block_warmup}"
                          + (f" --onnx-variants '{args.onnx_variants}'" if args.onnx_variants else "")
-                         + (" --no-spin" if args.no_spin else ""),
+                         + (" --no-spin" if args.no_spin else "") + (" --local" if args.local else ""),
               "machine": machine_info(), "threads": args.threads, "batch": 1,
               "load": quiet_label(before, load_info(), own_threads=args.threads),
               "timed": "Policy.act(obs) of one env: observation checks, history, forward, temporal ensembling",
