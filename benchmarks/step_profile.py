@@ -45,7 +45,8 @@ CATEGORIES = [  # (category, regex on the op name), first match wins
     ("conv backward", r"convolution_backward|mkldnn_convolution_backward"),
     ("conv forward", r"mkldnn_convolution|_convolution|aten::convolution|conv2d"),
     ("fused kernels backward", r"^_(NormAct|NormPoolReLU|SpatialExpectation|GroupNormCL)Backward"),
-    ("fused kernels forward", r"^baku::"),
+    # a custom autograd Function's forward shows under its class name; the wrapper adds baku::<name>
+    ("fused kernels forward", r"^baku::|^_(NormAct|NormPoolReLU|SpatialExpectation|GroupNormCL)$"),
     ("optimizer", r"Optimizer\.step|_fused_adamw|adamw"),
     ("matmul / attention", r"addmm|aten::mm|bmm|matmul|linear|scaled_dot_product|_flash_attention|baddbmm"),
     ("elementwise / copies", r"aten::(add|mul|div|sub|copy_|clone|to|_to_copy|contiguous|fill_|zero_|cat|stack|"
