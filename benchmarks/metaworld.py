@@ -68,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     from baku.policy import Policy
     from baku.suites.collect import CollectConfig, collect
     from baku.train.checkpoint import trained_steps
+    from baku.train.logger import last_logged
     from baku.train.loop import train
 
     v = VARIANTS[a.variant]
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     if done < steps:
         train(cfg, resume=str(run_dir) if done else None)
     t_train = time.perf_counter() - t0
-    reached, clock_s = trained_steps(run_dir), training_clock_s(run_dir)
+    reached, clock_s = trained_steps(run_dir), float(last_logged(run_dir / "log.jsonl", "train_s"))
     policy = Policy.from_checkpoint(run_dir)
     res = evaluate_policy(policy, EvalConfig(episodes=a.episodes, workers=a.workers, videos=0, success=a.success))
     out = {**header, "tasks": list(res["tasks"]), "demos_per_task": a.demos, "observation": obs, "steps": reached,
@@ -119,16 +120,6 @@ def main(argv: list[str] | None = None) -> int:
     print(table(out))
     print(f"wrote {path}")
     return 0
-
-
-def training_clock_s(run_dir: Path) -> float:
-    """The run's own training clock (``train_s`` in log.jsonl, continued across resumes), 0 if not logged."""
-    last = 0.0
-    log = run_dir / "log.jsonl"
-    for line in log.read_text().splitlines() if log.exists() else []:
-        rec = json.loads(line)
-        last = rec.get("train_s", last)
-    return float(last)
 
 
 def table(out: dict) -> str:

@@ -41,12 +41,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import load_info, machine_info, quiet_label, write_result  # noqa: E402
 from train_throughput import CONFIGS, VARIANTS, default_variant, make_data, setup, step_fn  # noqa: E402
 
+FUSED = ("_NormAct", "_NormPoolReLU", "_SpatialExpectation", "_GroupNormCL")  # baku's autograd Functions
 CATEGORIES = [  # (category, regex on the op name), first match wins
     ("conv backward", r"convolution_backward|mkldnn_convolution_backward"),
     ("conv forward", r"mkldnn_convolution|_convolution|aten::convolution|conv2d"),
-    ("fused kernels backward", r"^_(NormAct|NormPoolReLU|SpatialExpectation|GroupNormCL)Backward"),
+    ("fused kernels backward", rf"^({'|'.join(FUSED)})Backward"),
     # a custom autograd Function's forward shows under its class name; the wrapper adds baku::<name>
-    ("fused kernels forward", r"^baku::|^_(NormAct|NormPoolReLU|SpatialExpectation|GroupNormCL)$"),
+    ("fused kernels forward", rf"^baku::|^({'|'.join(FUSED)})$"),
     ("optimizer", r"Optimizer\.step|_fused_adamw|adamw"),
     ("matmul / attention", r"addmm|aten::mm|bmm|matmul|linear|scaled_dot_product|_flash_attention|baddbmm"),
     ("elementwise / copies", r"aten::(add|mul|div|sub|copy_|clone|to|_to_copy|contiguous|fill_|zero_|cat|stack|"
@@ -59,9 +60,8 @@ def wrap_fused_forwards() -> None:
     """Name the fused kernels' forward calls for the profiler (their C work runs under ctypes)."""
     from baku.models import fused_layers, group_norm
 
-    for mod, name in [(fused_layers, "_NormAct"), (fused_layers, "_NormPoolReLU"),
-                      (fused_layers, "_SpatialExpectation"), (group_norm, "_GroupNormCL")]:
-        cls = getattr(mod, name, None)
+    for name in FUSED:
+        cls = getattr(fused_layers, name, None) or getattr(group_norm, name, None)
         if cls is None or getattr(cls, "_profiled", False):
             continue
         apply = cls.apply

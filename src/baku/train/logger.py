@@ -22,15 +22,7 @@ class RunLogger:
 
     def last(self, key: str, default: float = 0.0) -> float:
         """The latest logged value of ``key`` (a resumed run continues its training clock from it)."""
-        if not self.enabled:
-            return default
-        value = default
-        for line in (Path(self.file.name).read_text().splitlines()):
-            try:
-                value = json.loads(line).get(key, value)
-            except ValueError:  # a line cut by a crash
-                continue
-        return value
+        return last_logged(self.file.name, key, default) if self.enabled else default
 
     def log(self, step: int, values: dict) -> None:
         if not self.enabled:
@@ -48,3 +40,15 @@ class RunLogger:
             self.file.close()
             if self.tb is not None:
                 self.tb.close()
+
+
+def last_logged(log_jsonl, key: str, default: float = 0.0) -> float:
+    """The latest value of ``key`` in a run's ``log.jsonl`` (``default`` if never logged or no file)."""
+    path = Path(log_jsonl)
+    value = default
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            value = json.loads(line).get(key, value)
+        except ValueError:  # a line cut by a crash
+            continue
+    return value
