@@ -82,6 +82,72 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     assert best["return"] == top["return"] and best["best_env_steps"] == top["env_steps"]
     with pytest.raises(ValueError, match="hidden=16"):
         train_experts(ExpertConfig(budget=4000, **{**cfg, "hidden": 32}))
+    # another task trained into the same folder later adds its line; reacher_easy's stays
+    other = train_experts(ExpertConfig(budget=1000, **{**cfg, "tasks": "cartpole_balance"}))["cartpole_balance"]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["reacher_easy"]["return"] == pytest.approx(best["return"])
+    assert summary["cartpole_balance"]["return"] == pytest.approx(other["return"])
+
+
+def _children(pid: int) -> list[int]:
+    from pathlib import Path
+
+    out = []
+    for p in Path("/proc").iterdir():
+        try:
+            if p.name.isdigit() and f"PPid:\t{pid}\n" in (p / "status").read_text() \
+                    and "multiprocessing-fork" in (p / "cmdline").read_text():
+                out.append(int(p.name))
+        except OSError:
+            pass
+    return out
+
+
+def _alive(pid: int) -> bool:
+    from pathlib import Path
+
+    try:
+        return "State:\tZ" not in (Path("/proc") / str(pid) / "status").read_text()
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not __import__("pathlib").Path("/proc/self/status").exists(), reason="reads /proc")
+def test_sigterm_stops_the_parallel_workers(tmp_path):
+    """`kill PID` of `baku experts --jobs 2` stops its workers too: left running, they would go on writing
+    checkpoints into the folder a re-run resumes from."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "baku", "experts", "dmc", "--tasks", "cartpole_balance,reacher_easy",
+                             "--jobs", "2", "--budget", "1000000", "--hidden", "16", "--batch", "16", "--no-progress",
+                             "--out", str(tmp_path)], env={**os.environ, "OMP_NUM_THREADS": "1"},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        for _ in range(600):  # until both workers are training (generous: a loaded machine imports slowly)
+            workers = _children(proc.pid)
+            if len(workers) == 2 and all((tmp_path / t).is_dir() for t in ("cartpole_balance", "reacher_easy")):
+                break
+            assert proc.poll() is None, "baku experts exited before its workers started"
+            time.sleep(0.2)
+        assert len(workers) == 2, workers
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=120)
+        for _ in range(300):
+            if not any(_alive(w) for w in workers):
+                break
+            time.sleep(0.2)
+        assert not any(_alive(w) for w in workers), [w for w in workers if _alive(w)]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for w in workers:
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
 
 
 def test_missing_expert_says_how_to_train_it(tmp_path):

@@ -6,7 +6,7 @@ Layout of the experts folder::
                    state.json          env steps done, episodes, numpy RNG, evaluation history
                    expert.safetensors  the final actor (what ``baku collect dmc --experts`` loads)
                    expert.json         task, true widths, budget, final evaluation return, timings
-    EXPERTS/summary.json              the final return per task of the last run
+    EXPERTS/summary.json              the final return per task (each run updates its own tasks)
 
 Counting: the budget is in **env steps** (dm_control steps; the authors' "frames"), two per
 policy step (action repeat 2); a 1000-env-step episode is 500 policy decisions and one update
@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import signal
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -207,6 +208,10 @@ def _job(args) -> dict:
     return train_task(cfg, task, pos)
 
 
+def _exit_on_sigterm(signum, frame):
+    raise SystemExit(128 + signum)
+
+
 def train_experts(cfg: ExpertConfig) -> dict[str, dict]:
     """Train every task (``cfg.jobs`` at a time, each in its own process); writes summary.json."""
     from baku.suites import get_suite
@@ -223,11 +228,24 @@ def train_experts(cfg: ExpertConfig) -> dict[str, dict]:
             results[t] = train_task(cfg, t)
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(min(cfg.jobs, len(tasks))) as pool:
-            for info in pool.imap_unordered(_job, [(cfg, t, i) for i, t in enumerate(tasks)]):
-                results[info["task"]] = info
-    summary = {t: {k: results[t][k] for k in ("return", "normalized_return", "env_steps", "train_s")} for t in tasks}
-    (Path(cfg.out) / "summary.json").write_text(json.dumps(summary, indent=1))
+        # `kill PID` must not leave the workers training on, writing into the folder a re-run resumes
+        # from: SIGTERM unwinds the with-block, whose exit terminates the pool.
+        try:
+            previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+        except ValueError:  # not the main thread (a library caller): signals are not ours to take
+            previous = None
+        try:
+            with ctx.Pool(min(cfg.jobs, len(tasks))) as pool:
+                for info in pool.imap_unordered(_job, [(cfg, t, i) for i, t in enumerate(tasks)]):
+                    results[info["task"]] = info
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
+    # Experts are often trained a few tasks per run into one folder: keep the other tasks' lines.
+    summary_path = Path(cfg.out) / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    summary.update({t: {k: results[t][k] for k in ("return", "normalized_return", "env_steps", "train_s")} for t in tasks})
+    summary_path.write_text(json.dumps(summary, indent=1))
     return {t: results[t] for t in tasks}
 
 
