@@ -215,3 +215,36 @@ def test_collect_summary_reports_returns_not_success(dataset):
         r = summary["expert"][t]["mean_return"]
         line = next(x for x in text.splitlines() if x.strip().startswith(t))
         assert f"{r:.1f}" in line and f"({r / 1000:.3f})" in line and " 2 episodes" in line
+
+
+def test_compare_on_dmc_scores_by_normalized_return(dataset, tmp_path):
+    """BAKU, RT-1 and MT-ACT train on the mixed-width DMC store (state widths 5 / 6, actions 1 / 2) and are
+    scored by normalized return on the same seeds; the tables say so instead of "success" and Wilson."""
+    from baku.ablate import markdown as ablate_markdown
+    from baku.compare import run_compare
+    from baku.config import apply_overrides, preset
+
+    small = {"rt1": ["data.history=2", "model.hidden_dim=32", "model.repr_dim=32", "model.n_layer=1", "model.n_head=2",
+                     "model.rt1_bins=16", "model.rt1_tokens=2"],
+             "mtact": ["model.hidden_dim=32", "model.n_layer=1", "model.n_head=2", "model.mtact_ffn=64",
+                       "model.mtact_latent=4"]}
+    base = apply_overrides(preset("dmc"), [f"data.path={dataset[0]}", "train.steps=2", "train.threads=1",
+                                           "train.precision=fp32", "data.val_fraction=0", *SMALL_MODEL])
+    eval_kw = {"episodes": 2, "horizon": 6, "workers": 0, "envs": 2, "videos": 0, "progress": False}
+    res = run_compare(base, tmp_path / "cmp", eval_kw, small, log=lambda *a: None)
+    assert [m["arch"] for m in res["methods"]] == ["baku", "rt1", "mtact"]
+    assert [m["paper"] for m in res["methods"]] == [0.70, 0.66, 0.59]  # Table 1, DMC
+    seeds = set()
+    for m in res["methods"]:
+        assert m["metric"] == "normalized_return" and set(m["tasks"]) == {"cartpole_balance", "reacher_easy"}
+        ev = json.loads((tmp_path / "cmp" / f"{m['run'].rsplit('/', 1)[1]}-eval" / "results.json").read_text())
+        returns = [e["return"] for t in ev["tasks"].values() for e in t["episodes_detail"]]
+        assert len(returns) == 4 and m["success"] == pytest.approx(np.mean(returns) / 1000)
+        seeds.add(ev["seeds"])
+    assert len(seeds) == 1
+    md = (tmp_path / "cmp" / "compare.md").read_text()
+    assert "normalized return" in md and "Student-t" in md and "Wilson" not in md and "DMC" in md
+    assert "| cartpole_balance |" in md and "| MT-ACT |" in md
+    table = json.loads((tmp_path / "cmp" / "ablation_baselines.json").read_text())
+    amd = ablate_markdown(table)
+    assert "normalized return (95% CI)" in amd and "success" not in amd

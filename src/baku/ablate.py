@@ -129,10 +129,13 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print,
             rule = eval_kw.get("success", "any")
             res = json.loads((ev_dir / "results.json").read_text()) if done >= cfg.train.steps and (
                 ev_dir / "results.json").exists() else None
-            if res is None or res.get("success_rule", "any") != rule:  # reuse only an evaluation under this rule
+            reusable = res is not None and (res.get("metric") == "normalized_return"  # DMC: no success rule
+                                            or res.get("success_rule", "any") == rule)
+            if not reusable:  # reuse only an evaluation under this rule
                 res = evaluate_checkpoint(run_dir, out=ev_dir, **{**eval_kw, **row.eval})
             entry.update({"success": res["mean"]["rate"], "ci95": res["mean"]["ci95"],
-                          "episodes": res["mean"]["episodes"], "success_rule": rule,
+                          "metric": res.get("metric", "success"), "episodes": res["mean"]["episodes"],
+                          "success_rule": None if res.get("metric") == "normalized_return" else rule,
                           "by_rule": {k: {"rate": v["rate"], "ci95": v["ci95"]}
                                       for k, v in (res.get("by_rule") or {}).items()}})
         results["rows"].append(entry)
@@ -149,6 +152,8 @@ def _previous(prev: dict, i: int, key: str, default):
 
 def markdown(results: dict) -> str:
     evaluated = [r for r in results["rows"] if "success" in r]
+    if evaluated and all(r.get("metric") == "normalized_return" for r in evaluated):
+        return _return_markdown(results)
     rule = evaluated[0].get("success_rule", "any") if evaluated else "any"
     # Rule `last` ran every episode to its horizon: both rules' columns, from the same episodes.
     both = bool(evaluated) and all(len(r.get("by_rule") or {}) > 1 for r in evaluated)
@@ -168,4 +173,19 @@ def markdown(results: dict) -> str:
         per_hour = (f"{r['success'] / (r['train_s'] / 3600):.2f}" if "success" in r and r["train_s"] > 0 else "—")
         lines.append(f"| {r['label']} | " + " | ".join(cells) + f" | {paper} | {r['train_s'] / 60:.1f} min | "
                      f"{per_hour} |")
+    return "\n".join(lines) + "\n"
+
+
+def _return_markdown(results: dict) -> str:
+    """The table of a return-scored suite (DMC): normalized return with its t interval, no success rule."""
+    lines = [f"Ablation **{results['group']}** on {results['suite']} ({results['steps']} steps, dataset "
+             f"`{results['dataset']}`), one run per row, everything else fixed; score: normalized return "
+             "(episode return / 1000), 95% Student-t interval of the mean over episodes.", "",
+             "| variant | normalized return (95% CI) | paper | train time | return per train hour |",
+             "|---|---|---|---|---|"]
+    for r in results["rows"]:
+        cell = f"{r['success']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]" if "success" in r else "—"
+        paper = "—" if r["paper"] is None else f"{r['paper']:.2f}"
+        per_hour = (f"{r['success'] / (r['train_s'] / 3600):.2f}" if "success" in r and r["train_s"] > 0 else "—")
+        lines.append(f"| {r['label']} | {cell} | {paper} | {r['train_s'] / 60:.1f} min | {per_hour} |")
     return "\n".join(lines) + "\n"

@@ -93,9 +93,12 @@ def _rule_text(r: dict) -> tuple[str, list[str]]:
 def markdown(r: dict) -> str:
     col = r["paper_column"] or "no paper column for this suite"
     rule_text, others = _rule_text(r)
+    by_return = any(m.get("metric") == "normalized_return" for m in r["methods"])
+    score = ("Score: normalized return (episode return / 1000), 95% Student-t intervals of the mean over episodes."
+             if by_return else "95% Wilson intervals.")
     lines = [f"BAKU vs. RT-1 vs. MT-ACT on {r['suite']} (dataset `{r['dataset']}`): {r['steps']} steps, batch "
              f"{r['batch_size']}, seed {r['seed']} for every method, evaluated on the same seeds; paper: Table 1, "
-             f"{col}. 95% Wilson intervals.{rule_text}", "",
+             f"{col}. {score}{rule_text}", "",
              "| method | ours (95% CI) | " + "".join(f"rule `{k}` (95% CI) | " for k in others)
              + "paper | parameters | steps | train time |", "|---|---|" + "---|" * len(others) + "---|---|---|---|"]
     for m in r["methods"]:
