@@ -80,6 +80,9 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     best = train_experts(ExpertConfig(budget=3000, keep="best", **cfg))["reacher_easy"]
     top = max(second["history"], key=lambda h: h["return"])
     assert best["return"] == top["return"] and best["best_env_steps"] == top["env_steps"]
+    # a re-run asking for fewer steps than were trained loads (replay included) and trains nothing more
+    again = train_experts(ExpertConfig(budget=1000, keep="best", **cfg))["reacher_easy"]
+    assert again["env_steps"] == 3000 and again["return"] == best["return"]
     with pytest.raises(ValueError, match="hidden=16"):
         train_experts(ExpertConfig(budget=4000, **{**cfg, "hidden": 32}))
     # another task trained into the same folder later adds its line; reacher_easy's stays

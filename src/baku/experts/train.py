@@ -117,16 +117,20 @@ def train_task(cfg: ExpertConfig, task: str, position: int = 0) -> dict:
     budget = cfg.budget_for(task)
     folder = Path(cfg.out) / task
     folder.mkdir(parents=True, exist_ok=True)
-    std_steps = cfg.std_steps or max(1, budget // ACTION_REPEAT // 4)
+    resuming = (folder / "state.json").exists() and (folder / "ckpt.safetensors").exists()
+    saved = json.loads((folder / "state.json").read_text()) if resuming else None
+    # A resumed expert keeps the exploration schedule it started with, whatever the new budget.
+    std_steps = cfg.std_steps or (saved or {}).get("agent", {}).get("std_steps") or max(1, budget // ACTION_REPEAT // 4)
     acfg = AgentConfig(hidden=cfg.hidden, lr=cfg.lr, batch=cfg.batch, nstep=cfg.nstep, std_steps=std_steps)
     torch.manual_seed(cfg.seed)
     agent = DDPGAgent(s_dim, a_dim, acfg)
-    replay = NStepReplay(s_dim, a_dim, min(cfg.replay_capacity, budget // ACTION_REPEAT + 10), acfg.nstep,
-                         acfg.gamma)
+    # Room for every transition so far too: a re-run with a smaller budget than was trained must still load.
+    rows = max(budget, saved["env_steps"] if saved else 0) // ACTION_REPEAT + 10
+    replay = NStepReplay(s_dim, a_dim, min(cfg.replay_capacity, rows), acfg.nstep, acfg.gamma)
     rng = np.random.default_rng(cfg.seed)
     state = {"task": task, "env_steps": 0, "episodes": 0, "history": [], "train_s": 0.0, "agent": asdict(acfg)}
-    if (folder / "state.json").exists() and (folder / "ckpt.safetensors").exists():
-        state = json.loads((folder / "state.json").read_text())
+    if saved is not None:
+        state = saved
         if state.get("agent", {}).get("hidden") != acfg.hidden:
             raise ValueError(f"{folder}: checkpoint has hidden={state['agent'].get('hidden')}, now {acfg.hidden}; "
                              "use the same settings or another --out")
@@ -244,7 +248,8 @@ def train_experts(cfg: ExpertConfig) -> dict[str, dict]:
     # Experts are often trained a few tasks per run into one folder: keep the other tasks' lines.
     summary_path = Path(cfg.out) / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    summary.update({t: {k: results[t][k] for k in ("return", "normalized_return", "env_steps", "train_s")} for t in tasks})
+    keys = ("return", "normalized_return", "env_steps", "train_s")
+    summary.update({t: {k: results[t][k] for k in keys} for t in tasks})
     summary_path.write_text(json.dumps(summary, indent=1))
     return {t: results[t] for t in tasks}
 
