@@ -12,6 +12,10 @@
         chunk 3, batch 128, state) for --train-steps -> baku eval (10 episodes per task, 500 policy steps), then
         a per-task table (expert return, BAKU normalized return with its 95% t interval) with the time of every
         stage into benchmarks/results/dmc_e2e.json and .md. Each stage is resumable; run under the machine lock.
+        --expert-budgets task=N,... sets per-task expert budgets (--expert-keep best keeps the best-evaluated
+        actor); --compare trains and evaluates BAKU, RT-1 and MT-ACT with `baku compare` (same steps, batch,
+        seed and evaluation seeds) instead of BAKU alone, into WORK/compare and benchmarks/results/NAME.json
+        (--name) with one column per method.
 
 Writes benchmarks/results/dmc_candidates.json with the load average before and after.
 """
@@ -132,14 +136,17 @@ def e2e(args) -> dict:
     load = {"before": open("/proc/loadavg").read().split()[:3]}
     t = {}
     t0 = time.perf_counter()
+    budgets = {k: int(v) for k, v in (kv.split("=") for kv in args.expert_budgets.split(",") if kv)}
     ex = train_experts(ExpertConfig(tasks=args.tasks, out=str(experts_dir), budget=args.expert_budget,
-                                    hidden=args.expert_hidden, batch=args.expert_batch, jobs=args.jobs,
-                                    progress=False))
+                                    budgets=budgets, hidden=args.expert_hidden, batch=args.expert_batch,
+                                    jobs=args.jobs, keep=args.expert_keep, progress=False))
     t["experts_s (this run; a resumed expert counts its own train_s)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     col = collect(CollectConfig(suite="dmc", tasks=args.tasks, demos=args.demos, out=str(work / "data"),
                                 images=False, experts=str(experts_dir)), progress=False)
     t["collect_s"] = time.perf_counter() - t0
+    if args.compare:
+        return _compare(args, work, ex, col, t, load)
     t0 = time.perf_counter()
     run_dir = work / "runs" / "dmc"
     if (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir()):
@@ -173,6 +180,42 @@ def e2e(args) -> dict:
     return out
 
 
+def _compare(args, work: Path, ex: dict, col: dict, t: dict, load: dict) -> dict:
+    """BAKU, RT-1 and MT-ACT (`baku compare dmc`) on the collected store: same steps, batch, seed, eval seeds."""
+    from baku.compare import run_compare
+    from baku.config import apply_overrides, preset
+
+    t0 = time.perf_counter()
+    base = apply_overrides(preset("dmc"), [f"data.path={work / 'data'}", f"train.steps={args.train_steps}",
+                                           f"train.save_every={args.train_steps}", "train.progress=false",
+                                           "train.log_every=100"])
+    res = run_compare(base, work / "compare", {"episodes": args.episodes, "workers": 0, "videos": 0,
+                                               "progress": False})
+    t["compare_s (training and evaluation of the three methods)"] = time.perf_counter() - t0
+    load["after"] = open("/proc/loadavg").read().split()[:3]
+    methods = [m["method"] for m in res["methods"]]
+    rows = {task: {"expert_return": ex[task]["return"], "expert_env_steps": ex[task]["env_steps"],
+                   "expert_train_s": ex[task]["train_s"], "demos_mean_return": col["expert"][task]["mean_return"],
+                   **{m["method"]: {"rate": m["tasks"][task]["rate"], "ci95": m["tasks"][task]["ci95"]}
+                      for m in res["methods"]}} for task in res["methods"][0]["tasks"]}
+    lines = ["| task | expert return (env steps) | demos' mean return | " + " | ".join(methods) + " |",
+             "|---|---|---|" + "---|" * len(methods)]
+    cell = lambda v: f"{v['rate']:.3f} [{v['ci95'][0]:.3f}-{v['ci95'][1]:.3f}]"  # noqa: E731
+    for task, r in rows.items():
+        lines.append(f"| {task} | {r['expert_return']:.0f} ({r['expert_env_steps']}) | {r['demos_mean_return']:.0f} | "
+                     + " | ".join(cell(r[m]) for m in methods) + " |")
+    lines.append("| **mean** | | | " + " | ".join(f"**{cell({'rate': m['success'], 'ci95': m['ci95']})}**"
+                                                  for m in res["methods"]) + " |")
+    lines.append("| paper (9 tasks) | | | " + " | ".join(f"{m['paper']:.2f}" for m in res["methods"]) + " |")
+    lines.append("| training time | | | " + " | ".join(f"{m['train_s'] / 60:.1f} min ({m['steps']} steps)"
+                                                        for m in res["methods"]) + " |")
+    lines.append("| parameters | | | " + " | ".join(f"{m['params'] / 1e6:.2f}M" for m in res["methods"]) + " |")
+    from machine import machine_info  # scripts here: their folder is sys.path[0]
+
+    return {"tasks": rows, "methods": res["methods"], "timing": t, "load": load, "settings": vars(args),
+            "command": " ".join(sys.argv), "machine": machine_info(), "markdown": "\n".join(lines)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -190,10 +233,14 @@ def main(argv=None) -> int:
     e.add_argument("--train-steps", type=int, default=3000)
     e.add_argument("--episodes", type=int, default=10)
     e.add_argument("--work", default=".cache/dmc-e2e")
+    e.add_argument("--expert-budgets", default="", help="per-task env steps, e.g. walker_walk=400000,...")
+    e.add_argument("--expert-keep", choices=["last", "best"], default="last")
+    e.add_argument("--compare", action="store_true", help="train and evaluate BAKU, RT-1 and MT-ACT (baku compare)")
+    e.add_argument("--name", default="dmc_e2e", help="results file name under benchmarks/results")
     args = p.parse_args(argv)
     if args.cmd == "e2e":
         res = e2e(args)
-        path = Path(__file__).parent / "results" / "dmc_e2e.json"
+        path = Path(__file__).parent / "results" / f"{args.name}.json"
         path.parent.mkdir(exist_ok=True)
         path.write_text(json.dumps(res, indent=1, default=str))
         path.with_suffix(".md").write_text(res["markdown"] + "\n")
