@@ -211,6 +211,7 @@ def test_collect_summary_reports_returns_not_success(dataset):
     _, summary = dataset
     text = format_summary(summary)
     assert "expert return per task" in text and "success" not in text and "%" not in text
+    assert "no rendering" in text and "incl. rendering" not in text  # state-only: nothing was rendered
     for t in ("cartpole_balance", "reacher_easy"):
         r = summary["expert"][t]["mean_return"]
         line = next(x for x in text.splitlines() if x.strip().startswith(t))

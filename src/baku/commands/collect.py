@@ -57,8 +57,10 @@ def run(args: argparse.Namespace) -> int:
 
 def format_summary(summary: dict) -> str:
     lines = [f"dataset: {summary['path']} ({summary['episodes']} episodes)",
-             f"this run: {summary['frames']} env steps in {summary['wall_s']:.0f} s "
-             f"({summary['steps_per_s']:.0f} steps/s incl. rendering)",
+             # recorded (policy) steps: DMC's action repeat makes each one two simulator steps
+             f"this run: {summary['frames']} recorded steps in {summary['wall_s']:.0f} s "
+             f"({summary['steps_per_s']:.0f} steps/s"
+             f"{', incl. rendering' if summary.get('images', True) else ', no rendering'})",
              ]
     scored = summary["expert"] and all("mean_return" in s for s in summary["expert"].values())
     if scored:  # return-scored suites (DMC) keep every episode: a success rate would read 100%

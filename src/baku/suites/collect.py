@@ -230,7 +230,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     writer = DatasetWriter(cfg.out, meta={"expert": {**old.get("expert", {}), **expert}})
     path = writer.close()
     return {"path": str(path), "episodes": len(writer), "expert": expert, "short": short, "wall_s": wall,
-            "frames": frames, "steps_per_s": frames / wall if wall > 0 else 0.0}
+            "frames": frames, "steps_per_s": frames / wall if wall > 0 else 0.0, "images": cfg.images}
 
 
 def _run_parallel(cfg: CollectConfig, jobs: list[dict], handle) -> None:
