@@ -136,7 +136,9 @@ def e2e(args) -> dict:
     load = {"before": open("/proc/loadavg").read().split()[:3]}
     t = {}
     t0 = time.perf_counter()
-    budgets = {k: int(v) for k, v in (kv.split("=") for kv in args.expert_budgets.split(",") if kv)}
+    from baku.commands.experts import parse_budgets
+
+    budgets = parse_budgets(args.expert_budgets)
     ex = train_experts(ExpertConfig(tasks=args.tasks, out=str(experts_dir), budget=args.expert_budget,
                                     budgets=budgets, hidden=args.expert_hidden, batch=args.expert_batch,
                                     jobs=args.jobs, keep=args.expert_keep, progress=False))

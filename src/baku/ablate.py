@@ -169,11 +169,15 @@ def markdown(results: dict) -> str:
             v = (r.get("by_rule") or {}).get(c) or ({"rate": r["success"], "ci95": r["ci95"]} if "success" in r
                                                       else None)
             cells.append("—" if v is None else f"{v['rate']:.2f} [{v['ci95'][0]:.2f}, {v['ci95'][1]:.2f}]")
-        paper = "—" if r["paper"] is None else f"{r['paper']:.2f}"
-        per_hour = (f"{r['success'] / (r['train_s'] / 3600):.2f}" if "success" in r and r["train_s"] > 0 else "—")
-        lines.append(f"| {r['label']} | " + " | ".join(cells) + f" | {paper} | {r['train_s'] / 60:.1f} min | "
-                     f"{per_hour} |")
+        lines.append(f"| {r['label']} | " + " | ".join(cells) + f" | {_tail_cells(r)} |")
     return "\n".join(lines) + "\n"
+
+
+def _tail_cells(r: dict) -> str:
+    """A row's paper, train time and score-per-train-hour cells."""
+    paper = "—" if r["paper"] is None else f"{r['paper']:.2f}"
+    per_hour = f"{r['success'] / (r['train_s'] / 3600):.2f}" if "success" in r and r["train_s"] > 0 else "—"
+    return f"{paper} | {r['train_s'] / 60:.1f} min | {per_hour}"
 
 
 def _return_markdown(results: dict) -> str:
@@ -185,7 +189,5 @@ def _return_markdown(results: dict) -> str:
              "|---|---|---|---|---|"]
     for r in results["rows"]:
         cell = f"{r['success']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]" if "success" in r else "—"
-        paper = "—" if r["paper"] is None else f"{r['paper']:.2f}"
-        per_hour = (f"{r['success'] / (r['train_s'] / 3600):.2f}" if "success" in r and r["train_s"] > 0 else "—")
-        lines.append(f"| {r['label']} | {cell} | {paper} | {r['train_s'] / 60:.1f} min | {per_hour} |")
+        lines.append(f"| {r['label']} | {cell} | {_tail_cells(r)} |")
     return "\n".join(lines) + "\n"
