@@ -87,6 +87,9 @@ def test_collect_resumes_with_the_next_seed(dataset, experts, tmp_path):
     ds = EpisodeStore(copy)
     assert len(ds) == 5
     assert [e["meta"]["seed"] for e in ds.episodes if e["task"] == "reacher_easy"] == [0, 1, 2]
+    # the summary counts every run's steps: a task finished earlier keeps its 2 x 500, the resumed one has 3 x 500
+    assert ds.info["expert"]["reacher_easy"]["steps"] == 1500 and ds.info["expert"]["reacher_easy"]["attempts"] == 3
+    assert ds.info["expert"]["cartpole_balance"]["steps"] == 1000
 
 
 def test_missing_expert_fails_before_writing(tmp_path, experts):

@@ -188,6 +188,9 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             if "return" in e["meta"]:
                 s["return_sum"] = s.get("return_sum", 0.0) + e["meta"]["return"]
             s["attempts"] = max(s["attempts"], int(e["meta"]["seed"]) + 1)
+            s["steps"] += int(e["length"])
+    for t, s in stats.items():  # earlier runs' failed attempts too, where their summary was written (a killed
+        s["steps"] = max(s["steps"], int(old.get("expert", {}).get(t, {}).get("steps", 0)))  # run wrote none)
     total = sum(j["need"] for j in jobs)
     bar = tqdm(total=total, desc=f"collect {cfg.suite}", unit="demo", disable=not progress, dynamic_ncols=True)
     t_start, frames, render_secs = time.perf_counter(), 0, 0.0
