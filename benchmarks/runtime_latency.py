@@ -23,6 +23,9 @@ measurement, quiet Xeon AMX, 2 threads: the ONNX step's p50 / p99 was 6.25 / 17.
 by step against 3.5 / 4.75 ms with ONNX Runtime alone; ``session.run`` alone 3.2-3.4 / 4.2-4.4 ms).
 Both runtimes still run in one process, as in ``baku serve``, and an episode of one follows an episode
 of the other, so what is left of that interference shows in the episode's first timed steps.
+``--processes`` puts each policy in its own process instead (spawned; the parent sends "run one
+episode" and gets the times back, so the episodes still alternate and only one process computes at a
+time): a robot computer runs one runtime, and this measures each without the other's idle threads.
 
 Sizes: Meta-World (preset metaworld: 1 camera 84x84, no proprio, chunk 10, 4-d actions) and LIBERO
 (preset libero: 2 cameras 128x128, 9-d proprio, chunk 10, 7-d actions). Targets (issue 15): p99 <= 4 ms
@@ -34,6 +37,7 @@ each variant's largest action difference from torch.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import tempfile
@@ -100,49 +104,114 @@ def onnx_variant(policy, export: Path, threads: int, opts: dict):
     return OnnxBackend(folder, threads, spin=spin, session_config=opts or None)
 
 
-def compare(ck, threads: int, steps: int, block: int = 100, block_warmup: int = 5, variants: dict | None = None,
-            no_spin: bool = False, local: bool = False) -> dict:
+def make_policy(name: str, ck, threads: int, export: Path, variants: dict, torch_policy=None):
+    """One of the compared policies: "torch", "onnx" (its export), "local" (the torch-free runner on the
+    same export) or an ONNX variant from ``--onnx-variants``."""
+    from baku.policy import Policy
+
+    if name == "torch":
+        return torch_policy or Policy.from_checkpoint(ck)
+    if name == "onnx":
+        return Policy.from_checkpoint(ck, runtime="onnx", threads=threads, export_dir=export)
+    if name == "local":  # the runner a robot computer uses (numpy + onnxruntime), on the same export
+        from baku_client.runner import LocalPolicy
+
+        return LocalPolicy(export, threads=threads)
+    base = torch_policy or Policy.from_checkpoint(ck)
+    return Policy(base.model, base.meta, backend=onnx_variant(base, export, threads, variants[name]))
+
+
+def run_episode(p, obs: dict, block: int, block_warmup: int) -> tuple[list[float], np.ndarray]:
+    """One episode of ``block`` steps from a reset; (times of the steps after the warm-up, ms; actions)."""
     import torch
 
-    from baku.policy import Policy
+    p.reset(num_envs=1)
+    ms, acts = [], []
+    for i in range(block):
+        t = time.perf_counter()
+        with torch.inference_mode():
+            a = p.act(obs)
+        dt = (time.perf_counter() - t) * 1e3
+        if i >= block_warmup:
+            ms.append(dt)
+        acts.append(a)
+    return ms, np.stack(acts)
+
+
+def _policy_process(conn, name: str, ck: str, threads: int, export: str, variants: dict) -> None:
+    """--processes: one policy in its own interpreter, running the episodes its parent asks for."""
+    import torch
+
+    torch.set_num_threads(threads)
+    p = make_policy(name, ck, threads, Path(export), variants)
+    conn.send(("ready", name))
+    while True:
+        msg = conn.recv()
+        if msg is None:
+            return
+        obs, block, warm = msg
+        conn.send(run_episode(p, obs, block, warm))
+
+
+def compare(ck, threads: int, steps: int, block: int = 100, block_warmup: int = 5, variants: dict | None = None,
+            no_spin: bool = False, local: bool = False, processes: bool = False) -> dict:
+    """Every policy runs whole episodes in turn, the order rotated each round, until each has ``steps`` timed
+    steps. ``processes``: each policy lives in its own process (only the one whose episode runs is busy), so
+    no runtime's idle threads (torch's spinning OpenMP team) share the process with another's."""
+    import torch
 
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
     export = Path(ck).parents[2] / "onnx"
-    pols = {"torch": Policy.from_checkpoint(ck),
-            "onnx": Policy.from_checkpoint(ck, runtime="onnx", threads=threads, export_dir=export)}
-    load_s = time.perf_counter() - t0
     variants = dict(variants or {})
     if no_spin:  # the same export with ONNX Runtime's idle threads yielding instead of spinning
         variants.setdefault("onnx_nospin", {"spin": "0"})
-    for name, opts in variants.items():
-        pols[name] = Policy(pols["torch"].model, pols["torch"].meta,
-                            backend=onnx_variant(pols["torch"], export, threads, opts))
-    if local:  # the torch-free runner a robot computer uses (numpy + onnxruntime), on the same export
-        from baku_client.runner import LocalPolicy
+    names = ["torch", "onnx", *variants, *(["local"] if local else [])]
+    tp = make_policy("torch", ck, threads, export, variants)
+    op = make_policy("onnx", ck, threads, export, variants, tp)  # exports once, here, before any child starts
+    obs = observation(tp, 0)
+    export_bytes = (export / "model.onnx").stat().st_size
+    if processes:
+        import multiprocessing as mp
 
-        pols["local"] = LocalPolicy(export, threads=threads)
-    obs = observation(pols["torch"], 0)
-    names = list(pols)
+        ctx = mp.get_context("spawn")
+        del tp, op
+        runners, procs, conns = {}, [], []
+        for k in names:
+            a, b = ctx.Pipe()
+            proc = ctx.Process(target=_policy_process, args=(b, k, str(ck), threads, str(export), variants),
+                               daemon=True)
+            proc.start()
+            procs.append(proc)
+            conns.append(a)
+            if a.recv()[0] != "ready":
+                raise RuntimeError(f"{k}: its process did not start")
+
+            def run(obs, block, warm, conn=a):
+                conn.send((obs, block, warm))
+                return conn.recv()
+            runners[k] = run
+    else:
+        pols = {"torch": tp, "onnx": op, **{k: make_policy(k, ck, threads, export, variants, tp) for k in names[2:]}}
+        runners = {k: (lambda obs, block, warm, p=pols[k]: run_episode(p, obs, block, warm)) for k in names}
+    load_s = time.perf_counter() - t0
     ms = {k: [] for k in names}
     first = {}  # each policy's actions over its first episode: the same observations, the same ensembling
     r = 0
-    while min(len(v) for v in ms.values()) < steps:
-        order = names[r % len(names):] + names[:r % len(names)]
-        for k in order:
-            p = pols[k]
-            p.reset(num_envs=1)
-            acts = []
-            for i in range(block):
-                t = time.perf_counter()
-                with torch.inference_mode():
-                    a = p.act(obs)
-                dt = (time.perf_counter() - t) * 1e3
-                if i >= block_warmup:
-                    ms[k].append(dt)
-                acts.append(a)
-            first.setdefault(k, np.stack(acts))
-        r += 1
+    try:
+        while min(len(v) for v in ms.values()) < steps:
+            order = names[r % len(names):] + names[:r % len(names)]
+            for k in order:
+                times, acts = runners[k](obs, block, block_warmup)
+                ms[k].extend(times)
+                first.setdefault(k, acts)
+            r += 1
+    finally:
+        if processes:
+            for conn, proc in zip(conns, procs):
+                with contextlib.suppress(OSError):
+                    conn.send(None)
+                proc.join(timeout=10)
     out = {k: percentiles(v) for k, v in ms.items()}
     diffs = {k: float(np.abs(first["torch"] - first[k]).max()) for k in names if k != "torch"}
     out["max_abs_action_diff"] = diffs["onnx"]
@@ -150,7 +219,8 @@ def compare(ck, threads: int, steps: int, block: int = 100, block_warmup: int = 
     out["episodes_per_policy"] = r
     out["variants"] = {k: variants.get(k, {}) for k in names if k.startswith("onnx_")}
     out["load_and_export_s"] = round(load_s, 1)
-    out["export_mib"] = round(pols["onnx"].backend.net.model_bytes / 2**20, 1)
+    out["export_mib"] = round(export_bytes / 2**20, 1)
+    out["processes"] = "one per policy" if processes else "all policies in one process"
     return out
 
 
@@ -172,6 +242,8 @@ def main() -> int:
                     help="also time the export with ONNX Runtime's spin-waiting off (session.intra_op.allow_spinning=0)")
     ap.add_argument("--local", action="store_true",
                     help="also time baku_client.runner.LocalPolicy (torch-free, numpy + onnxruntime) on the same export")
+    ap.add_argument("--processes", action="store_true",
+                    help="each policy in its own process (episodes still alternate; one process busy at a time)")
     ap.add_argument("--out", default="", help="JSON (default benchmarks/results/runtime_latency_<threads>t.json)")
     args = ap.parse_args()
     if not 0 <= args.block_warmup < args.block:
@@ -189,7 +261,7 @@ def main() -> int:
             ck = random_checkpoint(Path(tmp) / name, **size)
             r = {"size": name, "target_p99_ms": target,
                  **compare(ck, args.threads, args.steps, args.block, args.block_warmup, variants, args.no_spin,
-                         args.local)}
+                         args.local, args.processes)}
             r["onnx_meets_target"] = r["onnx"]["p99_ms"] is not None and r["onnx"]["p99_ms"] <= target
             rows.append(r)
             print(f"{name:9s} torch p50 {r['torch']['median_ms']:6.2f} p99 {fmt(r['torch']['p99_ms']):>6s} ms | "
@@ -205,13 +277,14 @@ def main() -> int:
                          f"benchmarks/runtime_latency.py --threads {args.threads} --steps {args.steps} "
                          f"--block {args.block} --block-warmup {args.block_warmup}"
                          + (f" --onnx-variants '{args.onnx_variants}'" if args.onnx_variants else "")
-                         + (" --no-spin" if args.no_spin else "") + (" --local" if args.local else ""),
+                         + (" --no-spin" if args.no_spin else "") + (" --local" if args.local else "")
+                         + (" --processes" if args.processes else ""),
               "machine": machine_info(), "threads": args.threads, "batch": 1,
               "load": quiet_label(before, load_info(), own_threads=args.threads),
               "timed": "Policy.act(obs) of one env: observation checks, history, forward, temporal ensembling",
               "interleaving": {"unit": "episode", "block_steps": args.block, "untimed_first_steps": args.block_warmup,
                                "order": "rotated every round (torch, onnx, ... then onnx, ..., torch)",
-                               "process": "all policies in one process",
+                               "process": "one per policy" if args.processes else "all policies in one process",
                                "why": "step-by-step alternation measured torch's spinning OpenMP threads taking the "
                                       "cores from ONNX Runtime's next call, not either runtime"}}
     print(f"# {header['machine']['cpu']}, {args.threads} threads: {header['load']['label']}")

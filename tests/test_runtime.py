@@ -236,3 +236,18 @@ def test_latency_benchmark_alternates_whole_episodes(setup, monkeypatch):
     assert all(len(set(calls[i:i + 4])) == 1 for i in range(0, len(calls), 4))  # an episode is one policy's
     assert runs == ["torch", "onnx", "onnx-1t", "onnx", "onnx-1t", "torch"]  # rotated order each round
     assert out["max_abs_action_diff"] < 1e-4 and out["max_abs_action_diff_by_variant"]["onnx_1t"] < 1e-4
+
+
+def test_latency_benchmark_in_one_process_per_policy(setup):
+    """--processes: each policy runs its episodes in its own spawned process; the parent still alternates
+    whole episodes and compares the children's actions with torch's."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import runtime_latency as rl
+    finally:
+        sys.path.pop(0)
+    ck, _, _ = setup
+    out = rl.compare(ck, threads=1, steps=3, block=3, block_warmup=1, processes=True)
+    assert out["processes"] == "one per policy" and out["episodes_per_policy"] == 2
+    assert out["torch"]["n"] == out["onnx"]["n"] == 4  # 2 episodes x (3 steps - 1 untimed)
+    assert out["max_abs_action_diff"] < 1e-4
