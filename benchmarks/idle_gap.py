@@ -47,6 +47,8 @@ def main() -> int:
     ap.add_argument("--size", default="metaworld", choices=sorted(SIZES))
     ap.add_argument("--gaps-ms", default="0,5,20,50,95")
     ap.add_argument("--modes", default="sleep,spin")
+    ap.add_argument("--quantize", default="", choices=["", "int8"],
+                    help="time the export's int8 copy (baku export --quantize int8): a quarter of the weights' bytes")
     ap.add_argument("--samples", type=int, default=1000, help="timed forwards per cell (>= 1,000 for a p99)")
     ap.add_argument("--out", default="benchmarks/results/idle_gap.json")
     args = ap.parse_args()
@@ -67,7 +69,13 @@ def main() -> int:
         ck = random_checkpoint(Path(tmp) / "ck", **size)
         pol = Policy.from_checkpoint(ck)
         export_onnx(pol.model, pol.meta, Path(tmp) / "onnx", log=lambda s: None)
-        net = ExportedNetwork(Path(tmp) / "onnx", threads=args.threads)
+        folder = Path(tmp) / "onnx"
+        if args.quantize:
+            from baku.export.quantize import quantize_export
+
+            quantize_export(folder, Path(tmp) / args.quantize, args.quantize, log=lambda s: None)
+            folder = Path(tmp) / args.quantize
+        net = ExportedNetwork(folder, threads=args.threads)
         md = net.meta
         rng = np.random.default_rng(0)
         feeds = {}
@@ -105,8 +113,10 @@ def main() -> int:
         print(f"{r['gap_ms']:7.0f} {r['mode']:6s} {r['median_ms']:6.2f} {r['p90_ms']:6.2f} {p99:>6s}")
     after = load_info()
     cmd = (f".venv/bin/python benchmarks/idle_gap.py --threads {args.threads} --size {args.size} "
-           f"--gaps-ms {args.gaps_ms} --modes {args.modes} --samples {args.samples}")
+           f"--gaps-ms {args.gaps_ms} --modes {args.modes} --samples {args.samples}"
+           + (f" --quantize {args.quantize}" if args.quantize else ""))
     record = {"command": cmd, "machine": machine_info(), "threads": args.threads, "size": args.size,
+              "model_mib": round(net.model_bytes / 2**20, 1), "quantize": args.quantize or None,
               "timed": "ExportedNetwork.session.run, batch 1, after a gap spent sleeping or spinning",
               "order": "cells alternate sample by sample, reversed every other round",
               "load": quiet_label(before, after, own_threads=args.threads),
