@@ -48,7 +48,7 @@ def main() -> int:
     ap.add_argument("--gaps-ms", default="0,5,20,50,95")
     ap.add_argument("--modes", default="sleep,spin")
     ap.add_argument("--quantize", default="", choices=["", "int8"],
-                    help="time the export's int8 copy (baku export --quantize int8): a quarter of the weights' bytes")
+                    help="time the export's int8 copy (baku export --quantize int8): about a third of the bytes")
     ap.add_argument("--samples", type=int, default=1000, help="timed forwards per cell (>= 1,000 for a p99)")
     ap.add_argument("--out", default="benchmarks/results/idle_gap.json")
     args = ap.parse_args()
