@@ -21,14 +21,11 @@ Writes benchmarks/results/idle_gap.json (machine, load before/after, each cell's
 from __future__ import annotations
 
 import argparse
-import itertools
 import os
 import sys
 import tempfile
 import time
 from pathlib import Path
-
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import load_info, machine_info, percentiles, quiet_label, write_result  # noqa: E402
@@ -57,7 +54,7 @@ def main() -> int:
     for m in modes:
         if m not in ("sleep", "spin"):
             ap.error(f"--modes: {m!r} is not sleep or spin")
-    from baku.export.onnx_export import export_onnx
+    from baku.export.onnx_export import example_inputs, export_onnx
     from baku.policy import Policy
     from baku.serve.random_checkpoint import random_checkpoint
     from baku_client.exported import ExportedNetwork
@@ -76,21 +73,11 @@ def main() -> int:
             quantize_export(folder, Path(tmp) / args.quantize, args.quantize, log=lambda s: None)
             folder = Path(tmp) / args.quantize
         net = ExportedNetwork(folder, threads=args.threads)
-        md = net.meta
-        rng = np.random.default_rng(0)
-        feeds = {}
-        for spec in md["inputs"]:
-            shape = [1 if not isinstance(d, int) else d for d in spec["shape"]]
-            if spec["dtype"] == "uint8":
-                feeds[spec["name"]] = rng.integers(0, 256, shape, dtype=np.uint8)
-            elif spec["dtype"].startswith("int"):
-                feeds[spec["name"]] = np.zeros(shape, dtype=spec["dtype"])
-            else:
-                feeds[spec["name"]] = rng.normal(size=shape).astype(spec["dtype"])
+        feeds = example_inputs(net.meta["inputs"], 1, len(net.meta["instructions"]))
         for _ in range(50):
             net.session.run(None, feeds)
-        cells = list(itertools.product(gaps, modes)) if 0.0 not in gaps else \
-            [(0.0, "none")] + [(g, m) for g, m in itertools.product(gaps, modes) if g > 0]
+        # a zero gap is one cell, back to back (sleeping or spinning for 0 ms is the same thing)
+        cells = [(0.0, "none")] * (0.0 in gaps) + [(g, m) for g in gaps if g > 0 for m in modes]
         ms: dict[tuple[float, str], list[float]] = {c: [] for c in cells}
         t_start = time.perf_counter()
         for i in range(args.samples):
