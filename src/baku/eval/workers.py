@@ -65,6 +65,9 @@ class EnvHost:
 
 
 def _serve(conn, args: tuple) -> None:
+    from baku.lifetime import exit_with_parent
+
+    exit_with_parent()  # the pipe's EOF stops an idle worker; this stops one mid-episode too
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     host = None
     try:

@@ -239,7 +239,9 @@ def train_experts(cfg: ExpertConfig) -> dict[str, dict]:
         except ValueError:  # not the main thread (a library caller): signals are not ours to take
             previous = None
         try:
-            with ctx.Pool(min(cfg.jobs, len(tasks))) as pool:
+            from baku.lifetime import exit_with_parent  # and `kill -9 PID`: the kernel stops them
+
+            with ctx.Pool(min(cfg.jobs, len(tasks)), initializer=exit_with_parent) as pool:
                 for info in pool.imap_unordered(_job, [(cfg, t, i) for i, t in enumerate(tasks)]):
                     results[info["task"]] = info
         finally:

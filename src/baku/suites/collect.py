@@ -130,6 +130,9 @@ def _work(cfg: CollectConfig, job: dict, emit) -> None:
 
 
 def _worker_main(cfg: CollectConfig, jobs: "mp.Queue", results: "mp.Queue") -> None:
+    from baku.lifetime import exit_with_parent
+
+    exit_with_parent()  # a killed writer must not leave workers rendering episodes nobody will keep
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         while True:
