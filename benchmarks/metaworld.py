@@ -44,6 +44,8 @@ VARIANTS = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    from baku.suites.metaworld_tasks import START_PROTOCOLS
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--variant", choices=sorted(VARIANTS), default="cpu-state")
     ap.add_argument("--tasks", default=None, help="override the variant's task set")
@@ -60,13 +62,20 @@ def main(argv: list[str] | None = None) -> int:
                     help="result file benchmarks/results/metaworld-<name>.json (default: the variant)")
     ap.add_argument("--minutes", type=float, default=0.0,
                     help="training-clock budget (train.time_limit_min): training stops there, --steps is the cap")
+    ap.add_argument("--starts", choices=START_PROTOCOLS, default="random",
+                    help="Meta-World start states (baku.suites.metaworld): random, or benchmark = Meta-World's MT "
+                         "protocol (50 fixed variations per task, as the authors' env)")
+    ap.add_argument("--tail", type=int, default=5,
+                    help="steps recorded after the expert's first success (baku collect --tail; 1000 = to the horizon)")
     ap.add_argument("overrides", nargs="*", help="extra training overrides (section.key=value)")
     a = ap.parse_args(argv)
 
     from baku.config import apply_overrides, preset
+    from baku.data.store import EpisodeStore
     from baku.eval.runner import EvalConfig, evaluate_policy
     from baku.policy import Policy
     from baku.suites.collect import CollectConfig, collect
+    from baku.suites.metaworld import seen_starts
     from baku.train.checkpoint import trained_steps
     from baku.train.logger import last_logged
     from baku.train.loop import train
@@ -78,12 +87,13 @@ def main(argv: list[str] | None = None) -> int:
     header = {"command": " ".join(shlex.quote(x) for x in [sys.executable, *sys.argv]), "variant": a.variant,
               "machine": machine_info(), "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     print(f"# {header['command']}\n# {header['machine']}", flush=True)
-    data = work / f"data-{tasks.replace(',', '+')}-{a.demos}-{obs}"
+    suffix = ("" if a.starts == "random" else f"-{a.starts}") + ("" if a.tail == 5 else f"-tail{a.tail}")
+    data = work / f"data-{tasks.replace(',', '+')}-{a.demos}-{obs}{suffix}"
     t0 = time.perf_counter()
     col = collect(CollectConfig(tasks=tasks, demos=a.demos, image_size=84, out=str(data), workers=a.workers,
-                                images=obs == "pixels"))
+                                images=obs == "pixels", starts=a.starts, tail=a.tail))
     t_collect = time.perf_counter() - t0
-    run_name = f"{a.variant}-{tasks.replace(',', '+')}-{steps}"
+    run_name = f"{a.variant}-{tasks.replace(',', '+')}-{steps}{suffix}"
     over = [f"data.path={data}", f"train.steps={steps}", f"train.batch_size={a.batch_size}",
             f"train.out_dir={work / 'runs'}", f"train.run_name={run_name}", f"train.save_every={max(1000, steps // 5)}"]
     if obs == "state":
@@ -101,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     policy = Policy.from_checkpoint(run_dir)
     res = evaluate_policy(policy, EvalConfig(episodes=a.episodes, workers=a.workers, videos=0, success=a.success))
     out = {**header, "tasks": list(res["tasks"]), "demos_per_task": a.demos, "observation": obs, "steps": reached,
-           "steps_requested": steps, "time_limit_min": a.minutes,
+           "steps_requested": steps, "time_limit_min": a.minutes, "starts": a.starts, "tail": a.tail,
+           "seen_starts": seen_starts(EpisodeStore(data).episodes, res),
            "batch_size": a.batch_size, "collect_s": t_collect, "train_s": t_train,
            "train_clock_s": clock_s, "eval_s": res["timing"]["wall_s"],
            "expert_success": {t: s["success_rate"] for t, s in col["expert"].items()},

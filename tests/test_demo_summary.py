@@ -37,3 +37,15 @@ def test_paper_config_in_bf16(tmp_path):
 def test_state_run_is_not_called_pixels(tmp_path):
     text = _summary(tmp_path, ["data.obs=state", "train.precision=fp32"], 0, "fast")
     assert "state observations" in text and "pixels" not in text.split("\n")[0]
+
+
+def test_start_protocol_and_shared_starts_are_reported(tmp_path):
+    from baku.demo import _starts_line
+
+    line = _starts_line({"starts": "benchmark", "seen_starts": {"seen": 37, "episodes": 100, "success_seen": 30,
+                                                                "success_unseen": 41, "per_task": {}}})
+    assert "`benchmark`" in line and "37 of 100 evaluation episodes" in line
+    assert "30 of them succeeded, and 41 of the other 63" in line
+    line = _starts_line({"starts": "random", "seen_starts": None})
+    assert "`random`" in line and "no evaluation episode starts where a demonstration did" in line
+    assert "`random`" in _starts_line({})  # a summary written before protocols were recorded

@@ -48,6 +48,9 @@ class DemoConfig:
     image_size: int = 84
     workers: int = min(2, os.cpu_count() or 1)
     videos: int = 2
+    starts: str = "random"
+    """Meta-World start states (``baku.suites.metaworld``): ``random`` or ``benchmark`` (Meta-World's MT protocol,
+    50 fixed variations per task)."""
     success: str = "any"
     """Evaluation success rule (``baku.eval.outcome``); ``last`` runs every episode to its horizon and
     reports both rules."""
@@ -139,10 +142,12 @@ def plan_training(dc: DemoConfig, out: Path, elapsed_s: float, tasks: list[str],
 
 def run_demo(dc: DemoConfig) -> dict:
     """Run every stage; returns the summary (also written to ``<out>/report/summary.json``)."""
+    from baku.data.store import EpisodeStore
     from baku.eval.report import success_curve, training_curve, write_report
     from baku.eval.runner import EvalConfig, evaluate_policy
     from baku.policy import Policy
     from baku.suites.collect import CollectConfig, collect
+    from baku.suites.metaworld import seen_starts
     from baku.train.checkpoint import trained_steps
     from baku.train.loop import train
 
@@ -154,7 +159,7 @@ def run_demo(dc: DemoConfig) -> dict:
     t_all, started_s = time.perf_counter(), process_age_s()
     timings["start-up"] = started_s
     ccfg = CollectConfig(suite="metaworld", tasks=dc.tasks, demos=dc.demos, image_size=dc.image_size, out=str(data),
-                         workers=dc.workers, render="fast")
+                         workers=dc.workers, render="fast", starts=dc.starts)
     collected = _stage("collect demonstrations", timings, lambda: collect(ccfg, progress=dc.progress))
     plan = plan_training(dc, out, time.perf_counter() - t_all + started_s, list(ccfg.tasks),
                          collected.get("steps_per_s", 0.0))
@@ -177,6 +182,7 @@ def run_demo(dc: DemoConfig) -> dict:
     ecfg = EvalConfig(tasks=None, episodes=dc.episodes, workers=max(1, dc.workers), videos=dc.videos,
                       success=dc.success, out=str(report), progress=dc.progress)
     results = _stage("evaluate", timings, lambda: evaluate_policy(policy, ecfg))
+    seen = seen_starts(EpisodeStore(data).episodes, results)
     files = write_report(results, report)
     (report / "config.json").write_text((run_dir / "config.json").read_text())
     curve = training_curve(run_dir / "log.jsonl", report / "training_curve.png")
@@ -188,6 +194,7 @@ def run_demo(dc: DemoConfig) -> dict:
                "mean_ci95": results["mean"]["ci95"], "success_rule": results["success_rule"],
                "by_rule": {k: {"rate": v["rate"], "ci95": v["ci95"]} for k, v in results["by_rule"].items()},
                "per_task": {t: r["rate"] for t, r in results["tasks"].items()}, "timings_s": timings,
+               "starts": results["settings"].get("starts"), "seen_starts": seen,
                "wall_s": wall, "expert_success": {t: s["success_rate"] for t, s in collected["expert"].items()},
                "files": {**files, "training_curve": curve, "success_vs_minutes": learning,
                          "config": str(report / "config.json")},
@@ -226,6 +233,18 @@ def _setting_lines(cfg: dict, results: dict) -> tuple[str, str, str]:
     return title, seen, f"{arch}, {precision} (as the run resolved train.precision){budget}"
 
 
+def _starts_line(s: dict) -> str:
+    """The start-state protocol the episodes ran under, and how many evaluation starts a demonstration shared."""
+    seen = s.get("seen_starts")
+    if s.get("starts") == "benchmark" and seen:
+        return (f"- start states: `benchmark` (Meta-World's MT protocol: 50 fixed object/goal variations per task, "
+                f"one drawn per seed); {seen['seen']} of {seen['episodes']} evaluation episodes start from a "
+                f"variation that a demonstration of their task also started from: {seen['success_seen']} of them "
+                f"succeeded, and {seen['success_unseen']} of the other {seen['episodes'] - seen['seen']}")
+    return (f"- start states: `{s.get('starts') or 'random'}` (object and goal positions drawn afresh from each "
+            "episode's seed: no evaluation episode starts where a demonstration did)")
+
+
 def _summary_md(s: dict, results: dict) -> str:
     lo, hi = s["mean_ci95"]
     t = s["timings_s"]
@@ -241,8 +260,10 @@ def _summary_md(s: dict, results: dict) -> str:
              f"({RULE_TEXT[rule]})" + (f"; from the same episodes, {', '.join(other)}" if other else "") + ".", "",
              f"- demonstrations: {s['demos_per_task']} per task from Meta-World's scripted experts "
              f"(the paper: 35 from RL experts), {seen}",
+             _starts_line(s),
              f"- training: {s['train_steps']} steps at batch {s['batch_size']} (the paper: 600k), {arch}",
-             f"- wall time: {s['wall_s'] / 60:.1f} min (start-up {t.get('start-up', 0):.0f} s, collect {t.get('collect demonstrations', 0):.0f} s, train "
+             f"- wall time: {s['wall_s'] / 60:.1f} min (start-up {t.get('start-up', 0):.0f} s, collect "
+             f"{t.get('collect demonstrations', 0):.0f} s, train "
              f"{t.get('train', 0):.0f} s, evaluate {t.get('evaluate', 0):.0f} s)", "",
              "Files: `results.md` (table), `success.png` (per-task chart), `training_curve.png`, `config.json` "
              "(resolved config), `videos/`.", ""]

@@ -6,6 +6,8 @@ import argparse
 
 
 def add_parser(sub) -> None:
+    from baku.suites.metaworld_tasks import START_PROTOCOLS
+
     p = sub.add_parser("collect", help="record scripted-expert demonstrations (Meta-World) into a dataset",
                        description="Record scripted-expert demonstrations into a baku dataset. Resumable: re-run "
                                    "the same command after an interruption to continue.")
@@ -27,6 +29,10 @@ def add_parser(sub) -> None:
                         "Evaluation uses the same setting as the dataset")
     p.add_argument("--camera", default=None, help="override the per-task camera (corner/corner3) for every task")
     p.add_argument("--tail", type=int, default=5, help="steps recorded after the first success")
+    p.add_argument("--starts", choices=START_PROTOCOLS, default=None,
+                   help="Meta-World start states: random = fresh object/goal positions per seed (default); benchmark "
+                        "= Meta-World's MT protocol, 50 fixed variations per task, one drawn per seed (as the "
+                        "authors' env). Evaluation of the dataset's policies uses the same")
     p.add_argument("--no-images", action="store_true", help="state-only dataset (no rendering; for state policies)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -42,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = CollectConfig(suite=args.suite, tasks=args.tasks, demos=args.demos or (500 if dmc else 35),
                         image_size=args.image_size, out=args.out, workers=args.workers, render=args.render,
                         camera=args.camera, tail=args.tail, images=not (args.no_images or dmc),
-                        experts=args.experts if dmc else "")
+                        experts=args.experts if dmc else "", starts=args.starts)
     try:
         summary = collect(cfg, progress=not args.no_progress)
     except (SuiteError, RenderBackendError) as e:

@@ -7,6 +7,7 @@ import argparse
 
 def add_parser(sub) -> None:
     from baku.demo import DEFAULT_DEMOS, DEFAULT_MINUTES, DEFAULT_STEPS, DemoConfig
+    from baku.suites.metaworld_tasks import START_PROTOCOLS
 
     d = DemoConfig()
     p = sub.add_parser("demo", help="end to end on Meta-World: collect, train BAKU from pixels, evaluate, report",
@@ -33,6 +34,9 @@ def add_parser(sub) -> None:
     p.add_argument("--success", choices=["any", "last"], default=d.success,
                    help="evaluation success rule (see baku eval --help); last also reports any, from the same "
                         "episodes")
+    p.add_argument("--starts", choices=START_PROTOCOLS, default=d.starts,
+                   help="Meta-World start states: random = fresh object/goal positions per seed; benchmark = "
+                        f"Meta-World's MT protocol, 50 fixed variations per task (default: {d.starts})")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("overrides", nargs="*", help="extra training config overrides (section.key=value)")
     p.set_defaults(func=run)
@@ -48,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     dc = DemoConfig(out=args.out, tasks=args.tasks, demos=args.demos, steps=args.steps or 0, minutes=minutes,
                     batch_size=args.batch_size,
                     episodes=args.episodes, workers=args.workers, videos=args.videos, success=args.success,
+                    starts=args.starts,
                     overrides=tuple(args.overrides), progress=not args.no_progress)
     try:
         s = run_demo(dc)

@@ -20,6 +20,8 @@ class _EvalParser(argparse.ArgumentParser):
 
 
 def add_parser(sub) -> None:
+    from baku.suites.metaworld_tasks import START_PROTOCOLS
+
     p = sub.add_parser("eval", help="evaluate a checkpoint in its simulated suite (Meta-World, LIBERO)",
                        description="Evaluate a checkpoint (run folder, checkpoint folder or model.safetensors) in "
                                    "the suite it was trained on; writes a report folder. 'baku eval merge PARTS... "
@@ -49,6 +51,10 @@ def add_parser(sub) -> None:
                         "last runs every episode to its horizon (more env steps and time: see docs/metaworld.md) "
                         "and reports both rules from the same episodes")
     p.add_argument("--seed-offset", type=int, default=0, help="start at evaluation seed 1e9 + OFFSET")
+    p.add_argument("--starts", choices=START_PROTOCOLS, default=None,
+                   help="Meta-World start states (default: those the checkpoint's dataset was collected with): "
+                        "random = fresh object/goal positions per seed, benchmark = Meta-World's 50 fixed "
+                        "variations per task")
     p.add_argument("--shard", default=None, metavar="K/N",
                    help="run shard K of N (0-based: 0/4 .. 3/4) of the (task, episode) pairs and write "
                         "OUT/shard-K-of-N.json; 'baku eval merge OUT' makes the report (docs/evaluation.md)")
@@ -120,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
                      horizon=args.horizon, success=args.success, videos=args.videos, seed_offset=args.seed_offset,
                      video_size=args.video_size,
                      threads=args.threads, out=str(out), progress=not args.no_progress, ensemble=args.ensemble,
-                     dataset=args.dataset, shard=shard, exact=args.exact)
+                     dataset=args.dataset, shard=shard, exact=args.exact, starts=args.starts)
     try:
         results = evaluate_policy(policy, cfg)
     except (SuiteError, RenderBackendError) as e:

@@ -53,6 +53,8 @@ class EvalConfig:
     exact: bool | None = None
     """Per-env inference, independent of batch composition (None = on for shards and for suites of one env
     per process, where it costs nothing; see the module docstring)."""
+    starts: str | None = None
+    """Start-state protocol (Meta-World: random / benchmark; None = the one the dataset was collected with)."""
     extra: dict = field(default_factory=dict)
 
 
@@ -123,8 +125,10 @@ def plan(policy, cfg: EvalConfig) -> dict[str, Any]:
     if cams:
         _check_cameras(policy, suite, suite_name, tasks, cams, image_size)
     horizons = {t: cfg.horizon or suite.task(t).horizon for t in tasks}
+    starts = suite.start_protocol(cfg.starts or info.get("starts"))  # SuiteError before any env starts
     return {"suite": suite_name, "suite_obj": suite, "tasks": tasks, "horizons": horizons, "episodes": episodes,
             "render": info.get("render", "fast"), "image_size": image_size, "camera": info.get("camera_override"),
+            "starts": starts,
             "instructions": {t: suite.task(t).instruction for t in tasks},
             # DMC has no success: its episodes are scored by return / return_scale (baku.eval.stats)
             "metric": getattr(suite, "metric", "success"), "return_scale": float(getattr(suite, "return_scale", 1.0))}

@@ -92,7 +92,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     policy.reset(num_envs=n_slots)
     # State policies need no images: only their recorded episodes render, for the video.
     images = bool(policy.model.cameras)
-    args = (p["suite"], p["image_size"], p["render"], p["camera"], images, cfg.video_size)
+    args = (p["suite"], p["image_size"], p["render"], p["camera"], images, cfg.video_size, p["starts"])
     groups = [list(range(n_slots))] if n_workers <= 1 else [list(range(n_slots))[i::n_workers]
                                                              for i in range(n_workers)]
     videos = VideoWriter(Path(cfg.out) / "videos", fps=min(30.0, policy.spec.fps or 30.0),
@@ -208,7 +208,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                                        "goal_k": goals.k if goals.mode == "intermediate_goal" else None}
     settings = {"suite": p["suite"], "tasks": p["tasks"], "episodes": p["episodes"], "seed_offset": cfg.seed_offset,
                 "horizons": p["horizons"], "success": cfg.success, "ensemble": policy.mode, "render": p["render"],
-                "image_size": p["image_size"], "camera": p["camera"], "goal": goal,
+                "image_size": p["image_size"], "camera": p["camera"], "starts": p["starts"], "goal": goal,
                 "inference": "exact" if exact else "batched", "instructions": p["instructions"],
                 "metric": p["metric"], "return_scale": p["return_scale"]}
     head = {"checkpoint": policy.meta.get("path"), "step": policy.meta.get("step"), "suite": p["suite"],

@@ -26,10 +26,11 @@ class EnvHost:
     """Envs of one worker, one per slot, rebuilt when a slot moves to another task."""
 
     def __init__(self, suite: str, image_size: int, render: str, camera: str | None, images: bool = True,
-                 video_size: int = 0):
+                 video_size: int = 0, starts: str | None = None):
         from baku.suites import get_suite
 
         self.suite = get_suite(suite)
+        self.env_kwargs = self.suite.start_kwargs(starts)
         self.image_size, self.render, self.camera, self.images = image_size, render, camera, images
         self.video_size = int(video_size or image_size)
         self.envs: dict[int, Any] = {}
@@ -48,7 +49,7 @@ class EnvHost:
                         self.envs[slot].close()
                     size = self.image_size if self.images else self.video_size
                     self.envs[slot] = self.suite.make_env(task, image_size=size, render=self.render,
-                                                          camera=self.camera, images=renders)
+                                                          camera=self.camera, images=renders, **self.env_kwargs)
                     self.tasks[slot] = (task, renders)
                 out.append((slot, self.envs[slot].reset(seed), False, 0.0))
             elif kind == "step":

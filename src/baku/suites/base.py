@@ -99,6 +99,24 @@ class Suite(abc.ABC):
     """At most this many live envs in one process (None: no limit). robosuite (LIBERO) keeps one
     render context per process; a second one in the same process failed on our machines."""
 
+    start_protocols: tuple[str, ...] = ()
+    """Start-state protocols ``make_env(starts=...)`` accepts (Meta-World: random / benchmark); () = none."""
+
+    def start_protocol(self, starts: str | None) -> str | None:
+        """``starts`` validated, None/"" resolved to the suite's default (its first protocol; None for a suite
+        without protocols); SuiteError naming the choices otherwise."""
+        if starts in (None, ""):
+            return self.start_protocols[0] if self.start_protocols else None
+        if starts not in self.start_protocols:
+            have = f"one of {', '.join(self.start_protocols)}" if self.start_protocols else "none (omit it)"
+            raise SuiteError(f"start protocol {starts!r} does not apply to {self.name}; its protocols: {have}")
+        return starts
+
+    def start_kwargs(self, starts: str | None) -> dict:
+        """``{"starts": protocol}`` to pass to ``make_env`` ({} for a suite without protocols)."""
+        protocol = self.start_protocol(starts)
+        return {} if protocol is None else {"starts": protocol}
+
     def cameras_for(self, task: str) -> list[str]:
         """Camera names an env of ``task`` renders (the image keys of its observations)."""
         return [self.task(task).camera]

@@ -31,7 +31,7 @@ from baku.data.store import DatasetWriter, Episode
 from baku.suites import get_suite
 from baku.suites.base import SuiteError, demo_seed
 
-SETTINGS_KEYS = ("suite", "render", "image_size", "camera_override", "tail", "images")
+SETTINGS_KEYS = ("suite", "render", "image_size", "camera_override", "tail", "images", "starts")
 
 
 @dataclass
@@ -53,6 +53,9 @@ class CollectConfig:
     """Give up on a task after this many attempts (0 = 3 x demos + 10)."""
     images: bool = True
     """Render camera images (False: a state-only dataset, ~20x faster to collect)."""
+    starts: str | None = None
+    """Start-state protocol of suites that have several (Meta-World: ``random`` / ``benchmark``; None = the
+    suite's first, ``random``); recorded in the dataset, and evaluation of its policies uses it too."""
     experts: str = ""
     """Folder of trained RL experts (``baku experts dmc --out``) for suites without scripted ones (DMC)."""
 
@@ -82,6 +85,8 @@ def _run_episode(env, seed: int, horizon: int, tail: int, full: bool = False) ->
         return None, steps
     images = {cam: np.stack([f[cam] for f in frames]) for cam in frames[0]}  # {} for state-only
     meta = {"seed": int(seed), "success_step": int(success_at), "camera": env.camera}
+    if getattr(env, "variation", None) is not None:  # Meta-World benchmark starts: which of the 50 starts
+        meta["variation"] = int(env.variation)
     if full:
         meta.update({"return": float(sum(rewards)), "state_dim": int(env.state_dim),
                      "action_dim": int(env.action_dim)})
@@ -109,7 +114,7 @@ def _work(cfg: CollectConfig, job: dict, emit) -> None:
     """Collect one task's missing demos; ``emit(kind, payload)`` reports each attempt."""
     suite = get_suite(cfg.suite)
     env = suite.make_env(job["task"], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera,
-                         images=cfg.images)
+                         images=cfg.images, **suite.start_kwargs(cfg.starts))
     full = bool(getattr(suite, "rl_experts", False))
     try:
         if full:  # trained RL experts (DMC): the policy of the task's expert folder
@@ -155,9 +160,10 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         raise SuiteError("--demos must be >= 1")
     if not cfg.out:
         raise SuiteError("an output path (--out) is required")
-    # Fail fast (and clearly) on a bad camera or render backend before starting workers.
+    cfg.starts = suite.start_protocol(cfg.starts)
+    # Fail fast (and clearly) on a bad camera, start protocol or render backend before starting workers.
     probe = suite.make_env(cfg.tasks[0], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera,
-                           images=cfg.images)
+                           images=cfg.images, **suite.start_kwargs(cfg.starts))
     probe.close()
     if getattr(suite, "rl_experts", False):  # every task's expert must exist before anything is written
         from baku.experts.train import load_expert
@@ -166,6 +172,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             load_expert(cfg.experts or "experts/dmc", t)
     settings = {"suite": cfg.suite, "render": cfg.render, "image_size": cfg.image_size,
                 "camera_override": cfg.camera, "tail": cfg.tail, "images": cfg.images}
+    if cfg.starts:
+        settings["starts"] = cfg.starts
     info = {**settings, "fps": suite.fps, "action_meaning": suite.action_meaning,
             "source": f"baku collect {cfg.suite} ("
                       + (f"RL experts from {cfg.experts or 'experts/dmc'})" if getattr(suite, "rl_experts", False)
@@ -175,7 +183,10 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             "tasks_info": {t: asdict(suite.task(t)) for t in cfg.tasks}}
     writer = DatasetWriter(cfg.out, meta=None)
     old = writer.meta.get("info", {})
-    clash = {k: (old[k], settings[k]) for k in SETTINGS_KEYS if k in old and old[k] != settings[k]}
+    before = dict(old)
+    if old and cfg.starts:  # collected before start protocols were recorded: the suite's default (random)
+        before.setdefault("starts", suite.start_protocol(None))
+    clash = {k: (before[k], settings.get(k)) for k in SETTINGS_KEYS if k in before and before[k] != settings.get(k)}
     if clash:
         raise SuiteError(f"{cfg.out} was collected with different settings "
                          f"({', '.join(f'{k}: {a!r} there, {b!r} now' for k, (a, b) in clash.items())}); "

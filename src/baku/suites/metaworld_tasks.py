@@ -10,6 +10,10 @@ tasks; the table lists 36 and we support all of them), renamed from v2 to v3 ids
 
 from __future__ import annotations
 
+START_PROTOCOLS = ("random", "benchmark")
+"""Start-state protocols (``baku.suites.metaworld``), the first the default; here so the CLI can offer them
+without importing the suite."""
+
 # name: (instruction, camera, horizon)
 TASKS: dict[str, tuple[str, str, int]] = {
     "assembly": ("put the ring onto the peg", "corner", 125),
