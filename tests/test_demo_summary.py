@@ -49,3 +49,13 @@ def test_start_protocol_and_shared_starts_are_reported(tmp_path):
     line = _starts_line({"starts": "random", "seen_starts": None})
     assert "`random`" in line and "no evaluation episode starts where a demonstration did" in line
     assert "`random`" in _starts_line({})  # a summary written before protocols were recorded
+
+
+def test_machine_and_training_speed_are_reported(tmp_path):
+    from baku.demo import _machine_line
+
+    line = _machine_line({"machine": "AMD EPYC, AVX2, no native bf16; 2 CPUs", "torch_threads": 2,
+                          "train_samples_per_s": 86.7})
+    assert line == "- machine: AMD EPYC, AVX2, no native bf16; 2 CPUs, 2 torch threads; training ran at 87 samples/s"
+    assert "samples/s" not in _machine_line({"machine": "x; 2 CPUs", "torch_threads": 1, "train_samples_per_s": None})
+    assert "- machine: not recorded" in _summary(tmp_path, ["train.precision=fp32"], 84, "fast")

@@ -11,7 +11,7 @@ import pytest
 from conftest import TINY
 
 from baku.config import ConfigError, apply_overrides, preset
-from baku.train.precision import CpuInfo, _proc_flags, cpu_native_bf16, resolve_precision
+from baku.train.precision import CpuInfo, _proc_flags, _proc_model, cpu_native_bf16, resolve_precision
 
 SPR = CpuInfo("x86_64", frozenset({"avx512f", "avx512_bf16", "amx_bf16", "amx_tile"}), "test")
 COOPER_LAKE = CpuInfo("x86_64", frozenset({"avx512f", "avx512_bf16"}), "test")
@@ -102,3 +102,22 @@ def test_trainer_logs_the_choice_once_and_records_it(toy_dataset, tmp_path, caps
                                                  "train.precision=fp32", *TINY]))
     assert "precision: fp32 (train.precision=fp32)" in capsys.readouterr().out
     assert json.loads((run / "config.json").read_text())["train"]["precision"] == "fp32"
+
+
+def test_report_names_the_cpu_its_isa_and_bf16():
+    x86 = "processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu fma avx avx2\n"
+    assert _proc_model(x86) == "AMD EPYC" and _proc_model("Features\t: fp asimd\n") == ""
+    epyc = CpuInfo("x86_64", frozenset(_proc_flags(x86)), "test", model=_proc_model(x86))
+    assert epyc.describe() == "AMD EPYC, AVX2, no native bf16"
+    spr = CpuInfo("x86_64", SPR.flags | {"avx2"}, "test", model="Intel Xeon")
+    assert spr.describe() == "Intel Xeon, AMX, native bf16"
+    assert CpuInfo("x86_64", SPR.flags, "test", onednn_max_isa="AVX512_CORE").describe().endswith("no native bf16")
+    assert GRAVITON3.describe() == "aarch64, SVE, native bf16"  # no model name: the architecture instead
+
+
+def test_forced_bf16_warns_how_slow_it_is():
+    on_avx2 = resolve_precision("bf16", cpu=LAPTOP, kernels_available=True)
+    assert on_avx2.precision == "bf16" and "matmuls ~100x, convolutions ~20x slower" in on_avx2.reason
+    on_avx512 = resolve_precision("bf16", cpu=OLD_XEON, kernels_available=True)
+    assert "fp32 is likely faster here" in on_avx512.reason and "AVX2" not in on_avx512.reason
+    assert "slower" not in resolve_precision("bf16", cpu=SPR, kernels_available=True).reason

@@ -150,6 +150,7 @@ def run_demo(dc: DemoConfig) -> dict:
     from baku.suites.metaworld import seen_starts
     from baku.train.checkpoint import trained_steps
     from baku.train.loop import train
+    from baku.train.precision import cpu_info
 
     check_budget(dc)
     out = Path(dc.out).absolute()
@@ -188,8 +189,9 @@ def run_demo(dc: DemoConfig) -> dict:
     curve = training_curve(run_dir / "log.jsonl", report / "training_curve.png")
     learning = success_curve(run_dir / "log.jsonl", report / "success_vs_minutes.png")  # with train.eval_every
     wall = time.perf_counter() - t_all + started_s
+    steps = trained_steps(run_dir)
     summary = {"report": str(report), "run": str(run_dir), "dataset": str(data), "tasks": results["tasks"] and
-               list(results["tasks"]), "demos_per_task": dc.demos, "train_steps": trained_steps(run_dir),
+               list(results["tasks"]), "demos_per_task": dc.demos, "train_steps": steps,
                "batch_size": dc.batch_size, "budget": plan, "mean_success": results["mean"]["rate"],
                "mean_ci95": results["mean"]["ci95"], "success_rule": results["success_rule"],
                "by_rule": {k: {"rate": v["rate"], "ci95": v["ci95"]} for k, v in results["by_rule"].items()},
@@ -198,7 +200,11 @@ def run_demo(dc: DemoConfig) -> dict:
                "wall_s": wall, "expert_success": {t: s["success_rate"] for t, s in collected["expert"].items()},
                "files": {**files, "training_curve": curve, "success_vs_minutes": learning,
                          "config": str(report / "config.json")},
-               "machine": f"{os.cpu_count()} CPUs", "torch_threads": cfg.train.threads or os.cpu_count()}
+               "machine": f"{cpu_info().describe()}; {os.cpu_count()} CPUs",
+               "torch_threads": cfg.train.threads or os.cpu_count(),
+               # this invocation's steps over its training time: a resumed run's earlier steps are not in it
+               "train_samples_per_s": (round((steps - done) * dc.batch_size / timings["train"], 1)
+                                       if timings.get("train") else None)}
     (report / "summary.json").write_text(json.dumps(summary, indent=1))
     (report / "summary.md").write_text(_summary_md(summary, results))
     return summary
@@ -233,6 +239,13 @@ def _setting_lines(cfg: dict, results: dict) -> tuple[str, str, str]:
     return title, seen, f"{arch}, {precision} (as the run resolved train.precision){budget}"
 
 
+def _machine_line(s: dict) -> str:
+    """The machine the run measured its timings on, and the training speed it got there."""
+    rate = s.get("train_samples_per_s")
+    return (f"- machine: {s.get('machine', 'not recorded')}, {s.get('torch_threads', '?')} torch threads"
+            + (f"; training ran at {rate:.0f} samples/s" if rate else ""))
+
+
 def _starts_line(s: dict) -> str:
     """The start-state protocol the episodes ran under, and how many evaluation starts a demonstration shared."""
     seen = s.get("seen_starts")
@@ -264,7 +277,8 @@ def _summary_md(s: dict, results: dict) -> str:
              f"- training: {s['train_steps']} steps at batch {s['batch_size']} (the paper: 600k), {arch}",
              f"- wall time: {s['wall_s'] / 60:.1f} min (start-up {t.get('start-up', 0):.0f} s, collect "
              f"{t.get('collect demonstrations', 0):.0f} s, train "
-             f"{t.get('train', 0):.0f} s, evaluate {t.get('evaluate', 0):.0f} s)", "",
+             f"{t.get('train', 0):.0f} s, evaluate {t.get('evaluate', 0):.0f} s)",
+             _machine_line(s), "",
              "Files: `results.md` (table), `success.png` (per-task chart), `training_curve.png`, `config.json` "
              "(resolved config), `videos/`.", ""]
     return "\n".join(lines) + "\n" + Path(s["files"]["markdown"]).read_text()

@@ -51,6 +51,16 @@ class CpuInfo:
     """Where the flags came from (for the log line)."""
     onednn_max_isa: str = ""
     """The ``ONEDNN_MAX_CPU_ISA`` environment variable, if set."""
+    model: str = ""
+    """The CPU's name ('AMD EPYC', 'Intel(R) Xeon(R) Processor @ 2.00GHz'; '' where unknown), for reports."""
+
+    def describe(self) -> str:
+        """One phrase for a report: the CPU's name, its vector ISA and whether it multiplies bf16 natively."""
+        isa = next((name for flag, name in (("amx_bf16", "AMX"), ("avx512f", "AVX-512"), ("avx2", "AVX2"),
+                                            ("sve", "SVE"), ("asimd", "NEON")) if flag in self.flags), "")
+        native, _ = cpu_native_bf16(self)
+        return ", ".join(x for x in (self.model or self.arch or "unknown CPU", isa,
+                                     "native bf16" if native else "no native bf16") if x)
 
 
 @dataclass(frozen=True)
@@ -66,6 +76,16 @@ class Precision:
         other = "fp32" if self.precision == "bf16" else "bf16"
         return (f"precision: {self.precision} ({self.reason}); fused kernels: {self.fused_kernels}; "
                 f"override with train.precision={other}")
+
+
+def _proc_model(text: str) -> str:
+    """The first processor's name in /proc/cpuinfo text ('model name'; '' where the kernel gives none, as most
+    Arm kernels)."""
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip().lower() == "model name":
+            return value.strip()
+    return ""
 
 
 def _proc_flags(text: str) -> set[str]:
@@ -101,9 +121,11 @@ def cpu_info() -> CpuInfo:
     """This machine's CPU, as far as the resolver needs it."""
     arch = platform.machine().lower()
     arch = {"amd64": "x86_64", "arm64": "aarch64"}.get(arch, arch)
-    flags, sources = set(), []
+    flags, sources, model = set(), [], ""
     try:
-        flags |= _proc_flags(Path("/proc/cpuinfo").read_text())
+        text = Path("/proc/cpuinfo").read_text()
+        flags |= _proc_flags(text)
+        model = _proc_model(text)
         sources.append("/proc/cpuinfo")
     except OSError:
         pass
@@ -115,7 +137,7 @@ def cpu_info() -> CpuInfo:
         flags |= _macos_arm_flags()
         sources.append("sysctl")
     return CpuInfo(arch, frozenset(flags), " + ".join(sources) or "none",
-                   os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper())
+                   os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper(), model or platform.processor())
 
 
 def cpu_native_bf16(cpu: CpuInfo) -> tuple[bool, str]:
@@ -151,11 +173,17 @@ def resolve_precision(requested: str, device: str = "cpu", fused_kernels: bool =
             cuda_bf16 = bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
         native, why = cuda_bf16, ("GPU supports bf16" if cuda_bf16 else "GPU has no bf16 support")
     else:
-        native, why = cpu_native_bf16(cpu if cpu is not None else cpu_info())
+        cpu = cpu if cpu is not None else cpu_info()
+        native, why = cpu_native_bf16(cpu)
     if requested == "auto":
         precision, reason = ("bf16" if native else "fp32"), f"auto: {why}"
     elif requested == "bf16" and not native:
-        precision, reason = "bf16", f"train.precision=bf16, but {why}; fp32 is likely faster here"
+        # AVX2 without AVX-512: oneDNN has no bf16 path, ATen falls back to scalar code (an AMD EPYC: matmul
+        # 1.3 against 154 GFLOP/s, a 3x3 conv 23x slower than fp32); AVX-512 without bf16: ~2.5x slower
+        slow = ("without AVX-512 bf16 runs in fallback code (measured on an AMD EPYC: matmuls ~100x, convolutions "
+                "~20x slower than fp32)" if dev == "cpu" and cpu.arch == "x86_64"
+                and "avx512f" not in cpu.flags else "fp32 is likely faster here")
+        precision, reason = "bf16", f"train.precision=bf16, but {why}; {slow}"
     else:
         precision, reason = requested, f"train.precision={requested}"
     if dev != "cpu":
