@@ -49,6 +49,7 @@ from baku.train.build import build
 from baku.train.loader import BatchStream
 from baku.train.loop import make_optimizer
 from baku.train.memory import retain_freed_memory
+from baku.train.precision import cpu_info, cpu_native_bf16
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import authors_step  # noqa: E402
@@ -105,8 +106,15 @@ def make_data(root: Path, c: dict, episodes: int = 24, T: int = 120) -> tuple[Pa
 
 
 def peak_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 10, trials: int = 5) -> float:
-    """Best of ``trials`` timings of ``reps`` square matmuls: a peak, so a disturbed trial must not count."""
+    """Best of ``trials`` timings of ``reps`` square matmuls: a peak, so a disturbed trial must not count.
+    Where one 2048 matmul takes over 0.5 s (bf16 on an AVX2 CPU: ATen's scalar fallback, ~1.3 GFLOP/s on an
+    AMD EPYC, 13 s a matmul) the size drops to 512: a peak of the same kernel in seconds, not a quarter hour."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    t = time.perf_counter()
+    a[:256] @ b  # an eighth of a matmul, to see whether the full size is affordable
+    if (time.perf_counter() - t) * 8 > 0.5:
+        n, reps = 512, 2
+        a, b = a[:n, :n].contiguous(), b[:n, :n].contiguous()
     for _ in range(2):
         a @ b
     best = 0.0
@@ -179,9 +187,15 @@ def run(args) -> dict:
     if not args.release_memory:
         retain_freed_memory()
     variants = dict(VARIANTS)
+    native, _ = cpu_native_bf16(cpu_info())
+    if args.variants == "auto" and not native:
+        # bf16 without hardware support is 2.5x (AVX-512, emulated) to 20-100x (AVX2) slower than fp32: its
+        # rows would take the whole run and say what the matmul peaks below say already
+        print("no native bf16 on this CPU: the bf16 rows are skipped (--variants all times them)", file=sys.stderr)
+        variants = {v: x for v, x in variants.items() if x[0] != "bf16"}
     if kernels.load() is None:  # no compiler (or a broken build): measure the rest, say so
         print(f"fused kernels unavailable, their row is skipped: {kernels.unavailable_reason()}", file=sys.stderr)
-        variants = {v: x for v, x in VARIANTS.items() if not x[2]}
+        variants = {v: x for v, x in variants.items() if not x[2]}
     before = load_info()
     peaks = {"fp32": peak_gflops(torch.float32), "bf16": peak_gflops(torch.bfloat16)}
     default, why = default_variant()
@@ -189,7 +203,8 @@ def run(args) -> dict:
                                     Path(sys.executable).name, *sys.argv]),
                "machine": {**machine_info(), "threads": args.threads,
                            "peak_gflops": {k: round(v, 1) for k, v in peaks.items()}},
-               "steps_per_round": args.steps, "rounds": args.rounds, "retained_heap": not args.release_memory,
+               "steps_per_round": args.steps, "rounds": args.rounds, "variants": list(variants),
+               "retained_heap": not args.release_memory,
                "fused_kernels_unavailable": None if kernels.load() is not None else kernels.unavailable_reason(),
                "default_variant": default, "default_reason": why, "rows": [], "ratios": {}}
     names = [AUTHORS, *variants]
@@ -260,6 +275,8 @@ def main():
     ap.add_argument("--steps", type=int, default=12, help="timed steps per variant per round")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--variants", choices=["auto", "all"], default="auto",
+                    help="auto: leave out the bf16 rows on a CPU without native bf16; all: every row")
     ap.add_argument("--release-memory", action="store_true",
                     help="leave glibc's default (return freed blocks to the OS), as train.retain_memory=false")
     ap.add_argument("--out", default="benchmarks/results/train_throughput.json")
