@@ -70,10 +70,12 @@ def test_demo_plans_training_from_the_budget(tmp_path):
     assert plan["time_limit_min"] == pytest.approx((20 * 60 - 120 - reserve) / 60, abs=0.01)
     # A re-run keeps the first plan (collection is then instant, so re-planning would train longer).
     assert plan_training(dc, tmp_path, elapsed_s=1.0, tasks=tasks, collect_rate=0.0) == plan
-    # Full horizons at 60% of the collection rate, plus the fixed margin.
+    # Full horizons at 45% of the collection rate, plus the fixed margin.
     from baku.suites import get_suite
 
     steps = 10 * sum(get_suite("metaworld").task(t).horizon for t in tasks)
-    assert reserve == pytest.approx(steps / 60.0 + 45.0)
+    assert reserve == pytest.approx(steps / 45.0 + 45.0)
+    # No measured collection rate (a reused dataset that recorded none): 20 steps/s per worker.
+    assert eval_reserve_s(tasks, 10, 2, collect_steps_per_s=0.0) == pytest.approx(steps / 40.0 + 45.0)
     with pytest.raises(BudgetError, match="--minutes 2 leaves"):
         plan_training(DemoConfig(minutes=2.0), tmp_path / "other", 100.0, tasks, 100.0)

@@ -105,18 +105,21 @@ def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 
 
 EVAL_MARGIN_S = 45.0
 """Start-up of training and evaluation, report and videos: not counted by either clock."""
+EVAL_RATE_OF_COLLECT = 0.45
+"""Evaluation's env steps/s as a fraction of collection's (both with the demo's workers; the policy's inference
+replaces the scripted expert). Seven MT10 demo runs on two CPUs needed 0.43-1.24 for their evaluation to fit;
+0.6 let two of them overrun (an AMD EPYC: 244 s against a 208-s reserve; the Xeon: 189 against 149)."""
 
 
 def eval_reserve_s(tasks: list[str], episodes: int, workers: int, collect_steps_per_s: float) -> float:
-    """Seconds to keep for the final evaluation: every episode to its full horizon at the rate collection
-    rendered (inference costs less than the scripted expert's rendering saves; measured 42-55 env steps/s
-    for evaluation against 50-110 for collection per worker), 40 steps/s per worker when collection was
-    reused."""
+    """Seconds to keep for the final evaluation: every episode to its full horizon at EVAL_RATE_OF_COLLECT
+    times the env steps/s collection measured (without a measured rate, 20 steps/s per worker: the slowest of
+    seven demo evaluations ran 21 per worker, the fastest 45), plus EVAL_MARGIN_S."""
     from baku.suites import get_suite
 
     suite = get_suite("metaworld")
     steps = episodes * sum(suite.task(t).horizon for t in tasks)
-    rate = 0.6 * collect_steps_per_s if collect_steps_per_s > 0 else 40.0 * workers
+    rate = EVAL_RATE_OF_COLLECT * collect_steps_per_s if collect_steps_per_s > 0 else 20.0 * workers
     return steps / max(rate, 10.0) + EVAL_MARGIN_S
 
 
