@@ -60,6 +60,13 @@ def machine_info() -> dict:
     bf16 autocast faster than fp32 on CPU (platform notes: 4.2 vs 1.6-2.0 CPU-s per step without).
     """
     model, flags = _cpuinfo()
+    try:  # with AMD's core generation and family/model: 'AMD EPYC' alone names Zen 1 to Zen 4
+        from baku.train.precision import _proc_model
+
+        with open("/proc/cpuinfo") as f:
+            model = _proc_model(f.read()) or model
+    except (ImportError, OSError):  # the client-only environment has no baku
+        pass
     info = {"cpu": model, "cores": os.cpu_count(), "flags": {f: f in flags for f in FLAGS},
             "python": platform.python_version(), "platform": platform.platform()}
     info["native_bf16"] = info["flags"]["avx512_bf16"] or info["flags"]["amx_bf16"]

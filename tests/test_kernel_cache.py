@@ -17,11 +17,14 @@ from baku.kernels import cache
 
 @pytest.fixture
 def fake_cc(tmp_path, monkeypatch):
-    """A 'compiler' that writes b'LIB <n>' to its -o file and counts its builds in tmp_path/builds."""
+    """A 'compiler' that writes b'OBJ' to its -o file when called with -c (the units, compiled side by side)
+    and b'LIB <n>' when linking, counting its builds (links) in tmp_path/builds."""
     cc = tmp_path / "fakecc"
     cc.write_text('#!/bin/sh\n[ "$1" = --version ] && { echo fakecc 1.0; exit 0; }\n'
-                  f'n=$(cat {tmp_path}/builds 2>/dev/null || echo 0); n=$((n+1)); echo $n > {tmp_path}/builds\n'
+                  'c=0; for a in "$@"; do [ "$a" = -c ] && c=1; done\n'
                   'while [ $# -gt 0 ]; do [ "$1" = -o ] && out="$2"; shift; done\n'
+                  '[ $c = 1 ] && { printf OBJ > "$out"; exit 0; }\n'
+                  f'n=$(cat {tmp_path}/builds 2>/dev/null || echo 0); n=$((n+1)); echo $n > {tmp_path}/builds\n'
                   'printf "LIB $n" > "$out"\n')
     cc.chmod(0o755)
     monkeypatch.setattr(cache, "_private", None)

@@ -111,6 +111,14 @@ def test_report_names_the_cpu_its_isa_and_bf16():
     assert epyc.describe() == "AMD EPYC, AVX2, no native bf16"
     spr = CpuInfo("x86_64", SPR.flags | {"avx2"}, "test", model="Intel Xeon")
     assert spr.describe() == "Intel Xeon, AMX, native bf16"
+    # 'AMD EPYC' alone names Zen 1 to Zen 4: the family and model numbers tell them apart, and only the
+    # first processor's block is read
+    zen = "vendor_id\t: AuthenticAMD\ncpu family\t: {}\nmodel\t\t: {}\nmodel name\t: AMD EPYC\n\n"
+    assert _proc_model(zen.format(23, 1) + zen.format(25, 1)) == "AMD EPYC (Zen 1, family 23 model 1)"
+    assert _proc_model(zen.format(25, 1)) == "AMD EPYC (Zen 3, family 25 model 1)"
+    assert _proc_model(zen.format(25, 250)) == "AMD EPYC (family 25 model 250)"  # unknown: the numbers only
+    intel = "vendor_id\t: GenuineIntel\ncpu family\t: 6\nmodel\t\t: 143\nmodel name\t: Intel(R) Xeon(R)\n"
+    assert _proc_model(intel) == "Intel(R) Xeon(R)"
     assert CpuInfo("x86_64", SPR.flags, "test", onednn_max_isa="AVX512_CORE").describe().endswith("no native bf16")
     assert GRAVITON3.describe() == "aarch64, SVE, native bf16"  # no model name: the architecture instead
 

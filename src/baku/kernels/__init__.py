@@ -43,6 +43,9 @@ from baku.kernels import cache
 
 _DIR = Path(__file__).parent
 _SOURCES = [_DIR / "norm_act.c", _DIR / "spatial_softmax.c"]
+# Compilation units: norm_act.c once per element type (see instantiate.h), so that they build in parallel.
+_UNITS = [(_DIR / "norm_act.c", ["-DBAKU_ONLY_BF16"]), (_DIR / "norm_act.c", ["-DBAKU_ONLY_F32"]),
+          (_DIR / "spatial_softmax.c", [])]
 _HEADERS = [_DIR / n for n in ("common.h", "instantiate.h", "norm_act_body.h", "spatial_softmax_body.h")]
 # -O2 with the vectorizer: as fast here as -O3 (108 ms of kernels per LIBERO step) and compiles in
 # ~7 s instead of ~13 (-O3 fully unrolls the 64/128-channel loops).
@@ -109,7 +112,8 @@ def _build(cc: str) -> Path:
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
     text = [p.read_text() for p in _SOURCES + _HEADERS]
     flag_sets = _flag_sets()
-    key = hashlib.sha256("\0".join([*text, " ".join(flag_sets[0]), version, _cpu_key(),
+    units = " ".join(f"{src.name}:{','.join(d)}" for src, d in _UNITS)
+    key = hashlib.sha256("\0".join([*text, " ".join(flag_sets[0]), units, version, _cpu_key(),
                                     platform.machine()]).encode()).hexdigest()[:16]
     out = cache.library_dir() / f"baku_kernels-{key}.so"
     if cache.verified(out):
@@ -120,9 +124,10 @@ def _build(cc: str) -> Path:
     os.close(fd)
     print(f"baku: compiling the fused CPU kernels into {out.parent} (once per machine, ~10 s)", file=sys.stderr,
           flush=True)
+    objs = tempfile.mkdtemp(prefix="baku-kernel-objs-", dir=out.parent)
     try:
         for flags in flag_sets:
-            proc = subprocess.run([cc, *flags, "-o", tmp, *map(str, _SOURCES), "-lm"], capture_output=True, text=True)
+            proc = _compile_units(cc, flags, Path(objs), tmp)
             if proc.returncode == 0:
                 break
         if proc.returncode != 0:
@@ -131,7 +136,28 @@ def _build(cc: str) -> Path:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        shutil.rmtree(objs, ignore_errors=True)
     return out
+
+
+def _compile_units(cc: str, flags: list[str], objs: Path, lib: str) -> subprocess.CompletedProcess:
+    """Compile ``_UNITS`` into ``objs`` side by side, one compiler each (norm_act.c in one gcc took 18 s on a
+    2-vCPU AMD EPYC, its bf16 and fp32 halves in two 9.5 s), then link them into ``lib``. Returns the first
+    failed step's result, or the link's."""
+    compile_flags = [f for f in flags if f != "-shared"]
+    jobs = []
+    for i, (src, defines) in enumerate(_UNITS):
+        cmd = [cc, *compile_flags, *defines, "-c", "-o", str(objs / f"unit{i}.o"), str(src)]
+        jobs.append((cmd, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
+    results = []
+    for cmd, p in jobs:
+        stdout, stderr = p.communicate()
+        results.append(subprocess.CompletedProcess(cmd, p.returncode, stdout, stderr))
+    failed = [r for r in results if r.returncode != 0]
+    if failed:
+        return failed[0]
+    return subprocess.run([cc, *flags, "-o", lib, *(str(objs / f"unit{i}.o") for i in range(len(_UNITS))), "-lm"],
+                          capture_output=True, text=True)
 
 
 def load() -> ctypes.CDLL | None:

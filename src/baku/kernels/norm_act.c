@@ -14,6 +14,7 @@
  */
 #include "common.h"
 
+#ifndef BAKU_ONLY_F32 /* once in a library built from one unit per type */
 /* 1 if built with OpenMP (the kernels then split images across threads themselves). */
 int baku_openmp(void) {
 #ifdef _OPENMP
@@ -22,6 +23,7 @@ int baku_openmp(void) {
     return 0;
 #endif
 }
+#endif
 
 /* x_hat = x * ka + kb per channel. */
 INLINE void norm_coefs(const float *mean, const float *rstd, const int c, int g, float *ka, float *kb) {

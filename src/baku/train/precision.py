@@ -78,14 +78,31 @@ class Precision:
                 f"override with train.precision={other}")
 
 
+# AMD's (family, model) -> core generation for the server parts we have met or expect: 'AMD EPYC' alone names
+# CPUs from Zen 1 (256-bit AVX2 split in two 128-bit halves) to Zen 4 (AVX-512 with bf16), whose fp32
+# training speed differs ~2.5x (the Quickstart's step: 150 samples/s on family 23 model 1, 375 on 25/1).
+_AMD_CORES = {(23, 1): "Zen 1", (23, 8): "Zen+", (23, 49): "Zen 2", (23, 113): "Zen 2", (25, 1): "Zen 3",
+              (25, 33): "Zen 3", (25, 17): "Zen 4", (25, 97): "Zen 4", (25, 160): "Zen 4c", (26, 2): "Zen 5"}
+
+
 def _proc_model(text: str) -> str:
     """The first processor's name in /proc/cpuinfo text ('model name'; '' where the kernel gives none, as most
-    Arm kernels)."""
+    Arm kernels), with AMD's core generation and family/model numbers where the name does not say them:
+    'AMD EPYC (Zen 1, family 23 model 1)'."""
+    fields: dict[str, str] = {}
     for line in text.splitlines():
         key, _, value = line.partition(":")
-        if key.strip().lower() == "model name":
-            return value.strip()
-    return ""
+        key = key.strip().lower()
+        if not key:
+            break  # the end of the first processor's block
+        fields.setdefault(key, value.strip())
+    name = fields.get("model name", "")
+    if name and fields.get("vendor_id") == "AuthenticAMD" and fields.get("cpu family", "").isdigit() \
+            and fields.get("model", "").isdigit():
+        family, model = int(fields["cpu family"]), int(fields["model"])
+        core = _AMD_CORES.get((family, model))
+        name += f" ({core + ', ' if core else ''}family {family} model {model})"
+    return name
 
 
 def _proc_flags(text: str) -> set[str]:
