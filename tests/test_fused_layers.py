@@ -154,11 +154,13 @@ def test_encoder_fused_as_accurate_as_pytorch_layers():
         assert fused <= 1.25 * pytorch + 5e-3, (k, fused, pytorch)
 
 
-def test_encoder_fp32_fused_matches_pytorch_layers():
+@pytest.mark.parametrize("width", [64, 16])
+def test_encoder_fp32_fused_matches_pytorch_layers(width):
     """The whole FiLM ResNet in fp32 (the default on CPUs without native bf16): fused kernels against
-    PyTorch's fp32 layers, output and every parameter gradient, to fp32 rounding."""
+    PyTorch's fp32 layers, output and every parameter gradient, to fp32 rounding. Width 16 (the tiny
+    preset's: 16 and 32 channels) runs the kernels' generic channel loops, 64 their unrolled 64/128 ones."""
     torch.manual_seed(0)
-    enc = FiLMResNet(cond_dim=32, out_dim=64).to(memory_format=torch.channels_last)
+    enc = FiLMResNet(cond_dim=32, out_dim=64, width=width).to(memory_format=torch.channels_last)
     img = _cl(torch.rand(4, 3, 48, 48))
     cond = torch.randn(4, 32)
     out = {}

@@ -37,6 +37,33 @@ def test_parameter_counts_match_reference():
     assert param_counts(mlp)["action_token"] == 0
 
 
+def test_encoder_width_narrows_every_stage():
+    """model.encoder_width=w: stem and layer1 w channels, layer2 2w, the keypoint conv reads 2w; the
+    paper's 64 is the default and rebuilds the reference's encoder exactly."""
+    from baku.config import ConfigError
+    from baku.models.resnet_film import FiLMResNet
+
+    assert preset("metaworld").model.encoder_width == 64
+    enc = FiLMResNet(64, 64, width=16)
+    assert enc.stem[0].out_channels == 16 and enc.blocks[1].conv2.out_channels == 16
+    assert enc.blocks[2].conv1.out_channels == 32 and enc.pool.conv.in_channels == 32
+    assert [f.out_features for f in enc.film] == [32, 32, 64, 64]  # (beta, gamma) per block
+    assert enc.feature_map(torch.rand(2, 3, 32, 32), torch.randn(2, 64)).shape == (2, 32, 4, 4)
+    spec = ModelSpec(cameras=["corner"], action_dim=4)
+    wide = param_counts(BakuModel(apply_overrides(preset("metaworld"), ["model.block_size=65"]), spec, _stats(4)))
+    narrow = param_counts(BakuModel(apply_overrides(preset("metaworld"), ["model.block_size=65",
+                                                                          "model.encoder_width=16"]), spec, _stats(4)))
+    assert wide["vision"] == 1_372_736 and narrow["vision"] < wide["vision"] / 3  # FiLM and projection: from 512
+    assert narrow["trunk"] == wide["trunk"] and narrow["head"] == wide["head"]
+
+    def block_convs(e):
+        return sum(m.weight.numel() for m in e.blocks.modules() if isinstance(m, torch.nn.Conv2d))
+    assert block_convs(FiLMResNet(64, 64)) == 16 * block_convs(enc)  # a quarter the width: 1/16 the weights
+    for bad in ("12", "0"):
+        with pytest.raises(ConfigError, match=f"model.encoder_width={bad} must be a positive multiple of 8"):
+            apply_overrides(preset("tiny"), [f"model.encoder_width={bad}"])
+
+
 @pytest.mark.parametrize("opts", [[], ["data.history=3"], ["model.film=false"], ["model.separate_encoders=true"],
                                   ["model.language=false"], ["data.use_proprio=false"]])
 def test_shapes_through_options(opts):

@@ -106,6 +106,10 @@ class ModelConfig:
     head_layers: int = 2
     """Hidden Linear-ReLU layers of the action heads (the reference: 2). GMM and BeT follow them with one
     more Linear(head_hidden, head_hidden) without activation, as the reference's shared trunk does."""
+    encoder_width: int = 64
+    """Channels of the image encoder's stem and first stage; the second has twice as many (paper and
+    reference: 64, ResNet-18's), for BAKU and RT-1 (MT-ACT's own ResNet-18 backbone keeps its width). Only
+    the ``tiny`` preset narrows it (16), to make a first run take seconds."""
     film: bool = True
     """FiLM-condition the image encoder on the instruction."""
     separate_encoders: bool = False
@@ -315,10 +319,13 @@ PRESETS: dict[str, typing.Callable[[], Config]] = {
                             data__goal_jitter=9, train__steps=200_000, train__batch_size=64),
     # Small and fast: the synthetic toy task used by tests and the offline demo, or a first try on any data:
     # the image size and the suite (for baku eval) are the dataset's.
+    # Its encoder is a quarter as wide as ResNet-18's (1/16 of the convolution FLOPs) and it trains 150 steps at lr
+    # 1e-3: on the toy that matched 300 steps of the full-width encoder at lr 1e-4 in held-out loss and action
+    # error (3 seeds) at a quarter of the training time (docs/performance.md, "The Quickstart's first run").
     "tiny": lambda: _preset(preset="tiny", suite="custom", model__image_size=0, model__n_layer=2,
                             model__hidden_dim=64, model__repr_dim=64, model__head_hidden=64, model__dropout=0.0,
-                            data__chunk=4, train__steps=300, train__batch_size=32, train__log_every=25,
-                            train__save_every=100, data__val_fraction=0.1),
+                            model__encoder_width=16, data__chunk=4, train__steps=150, train__lr=1e-3,
+                            train__batch_size=32, train__log_every=25, train__save_every=50, data__val_fraction=0.1),
 }
 
 
@@ -460,6 +467,8 @@ def validate(cfg: Config) -> None:
         (cfg.model.image_size == 0 or cfg.model.image_size >= 16,
          f"model.image_size={cfg.model.image_size}: use 0 (the dataset's size) or >= 16 (the encoder downsamples by 8 "
          f"before its spatial softmax)"),
+        (cfg.model.encoder_width >= 8 and cfg.model.encoder_width % 8 == 0,
+         f"model.encoder_width={cfg.model.encoder_width} must be a positive multiple of 8 (GroupNorm's 8 groups)"),
         (cfg.model.hidden_dim % max(cfg.model.n_head, 1) == 0, "model.hidden_dim must be divisible by model.n_head"),
         (cfg.model.n_layer >= 1 and cfg.model.n_head >= 1, "model.n_layer and model.n_head must be >= 1"),
         (0 <= cfg.model.dropout < 1, "model.dropout must be in [0, 1)"),

@@ -63,7 +63,8 @@ class BakuModel(nn.Module):
             raise ValueError(f"model.prompt={m.prompt} needs camera images (goal images)")
         R = m.repr_dim
         n_enc = len(self.cameras) if m.separate_encoders else min(1, len(self.cameras))
-        self.encoders = nn.ModuleList([FiLMResNet(R, R, film=m.film and self.use_lang) for _ in range(n_enc)])
+        self.encoders = nn.ModuleList([FiLMResNet(R, R, film=m.film and self.use_lang, width=m.encoder_width)
+                                       for _ in range(n_enc)])
         self.lang_proj = mlp([TEXT_DIM, R, R]) if self.use_lang else None
         self.proprio_proj = mlp([spec.proprio_dim, R, R]) if self.use_proprio else None
         self.state_proj = mlp([spec.state_dim, R, R]) if self.use_state else None

@@ -56,18 +56,22 @@ class SpatialSoftmax(nn.Module):
 class FiLMResNet(nn.Module):
     """uint8-free image encoder: float [N, 3, H, W] in [0, 1] and condition [N, cond_dim] -> [N, out_dim]."""
 
-    widths = (64, 64, 128, 128)
-
-    def __init__(self, cond_dim: int = 512, out_dim: int = 512, film: bool = True, pool: bool = True):
+    def __init__(self, cond_dim: int = 512, out_dim: int = 512, film: bool = True, pool: bool = True,
+                 width: int = 64):
+        """``width``: the stem's and layer1's channels, layer2 has twice as many (ResNet-18: 64; the
+        ``tiny`` preset narrows it, ``model.encoder_width``)."""
         super().__init__()
+        w = width
+        self.widths = (w, w, 2 * w, 2 * w)
+        self.out_channels = 2 * w
         # Applied as conv, then norm_pool_relu (GN -> max-pool -> ReLU, see baku.models.fused_layers);
         # a Sequential only to keep the reference's parameter names.
-        self.stem = nn.Sequential(nn.Conv2d(3, 64, 7, 2, 3, bias=False), _gn(64), nn.MaxPool2d(3, 2, 1), nn.ReLU())
-        self.blocks = nn.ModuleList([BasicBlock(64, 64), BasicBlock(64, 64), BasicBlock(64, 128, 2),
-                                     BasicBlock(128, 128)])
+        self.stem = nn.Sequential(nn.Conv2d(3, w, 7, 2, 3, bias=False), _gn(w), nn.MaxPool2d(3, 2, 1), nn.ReLU())
+        self.blocks = nn.ModuleList([BasicBlock(w, w), BasicBlock(w, w), BasicBlock(w, 2 * w, 2),
+                                     BasicBlock(2 * w, 2 * w)])
         self.film = nn.ModuleList([nn.Linear(cond_dim, 2 * c) for c in self.widths]) if film else None
         # pool=False: the feature map is the output (RT-1's TokenLearner reads it), no unused head layers.
-        self.pool = SpatialSoftmax(128, 256) if pool else None
+        self.pool = SpatialSoftmax(2 * w, 256) if pool else None
         self.proj = nn.Linear(512, out_dim) if pool else None
         # PyTorch's default init here; BakuModel applies the reference's rules (baku.models.init).
 
@@ -75,7 +79,7 @@ class FiLMResNet(nn.Module):
         return self.proj(self.pool(self.feature_map(x, cond)))
 
     def feature_map(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
-        """[N, 3, H, W] -> the FiLM'd map after the last block, [N, 128, H/8, W/8]."""
+        """[N, 3, H, W] -> the FiLM'd map after the last block, [N, 2 * width, H/8, W/8]."""
         x = norm_pool_relu(self.stem[0](x), self.stem[1])
         for i, block in enumerate(self.blocks):
             film = None

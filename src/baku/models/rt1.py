@@ -35,8 +35,6 @@ from baku.models.text import TEXT_DIM
 from baku.models.token_learner import TokenLearner
 from baku.models.trunk import GPTTrunk
 
-FMAP_CHANNELS = 128  # FiLMResNet's last block
-
 
 class RT1Head(nn.Module):
     """features [B, T, D] -> logits [B, T, A, bins]; its bins are fitted by the trainer's pre-fit stage."""
@@ -81,9 +79,10 @@ class RT1Model(BaselineModel):
         R, H = m.repr_dim, m.hidden_dim
         self.lang_proj = mlp([TEXT_DIM, R, R]) if self.use_lang else None
         if self.cameras:  # one encoder shared by the views, as the authors
-            self.encoder = FiLMResNet(R, R, film=m.film and self.use_lang, pool=False)
-            self.token_learner = TokenLearner(FMAP_CHANNELS, ff_mult=2, tokens=m.rt1_tokens)
-            self.image_proj = nn.Linear(FMAP_CHANNELS, R)
+            self.encoder = FiLMResNet(R, R, film=m.film and self.use_lang, pool=False, width=m.encoder_width)
+            fmap = self.encoder.out_channels  # 128 at the paper's width
+            self.token_learner = TokenLearner(fmap, ff_mult=2, tokens=m.rt1_tokens)
+            self.image_proj = nn.Linear(fmap, R)
         self.proprio_proj = mlp([spec.proprio_dim, R, R]) if self.use_proprio else None
         self.state_proj = mlp([spec.state_dim, R, R]) if self.use_state else None
         self.action_token = nn.Parameter(torch.empty(1, 1, 1, R))
