@@ -36,19 +36,26 @@ FLAGS = ("avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx512_vnni", "avx_v
 
 def _cpuinfo() -> tuple[str, set[str]]:
     """(model name, flag set) from /proc/cpuinfo; ("", set()) where there is none (macOS, Windows)."""
-    model, flags = "", set()
     try:
         with open("/proc/cpuinfo") as f:
-            for line in f:
-                key, _, val = line.partition(":")
-                key = key.strip()
-                if key == "model name" and not model:
-                    model = val.strip()
-                elif key in ("flags", "Features") and not flags:  # "Features" on ARM
-                    flags = set(val.split())
-                if model and flags:
-                    break
+            text = f.read()
     except OSError:
+        text = ""
+    model, flags = "", set()
+    for line in text.splitlines():
+        key, _, val = line.partition(":")
+        key = key.strip()
+        if key == "model name" and not model:
+            model = val.strip()
+        elif key in ("flags", "Features") and not flags:  # "Features" on ARM
+            flags = set(val.split())
+        if model and flags:
+            break
+    try:  # with AMD's core generation and family/model: 'AMD EPYC' alone names Zen 1 to Zen 4
+        from baku.train.precision import _proc_model
+
+        model = _proc_model(text) or model
+    except ImportError:  # the client-only environment has no baku
         pass
     return model or platform.processor() or platform.machine(), flags
 
@@ -60,13 +67,6 @@ def machine_info() -> dict:
     bf16 autocast faster than fp32 on CPU (platform notes: 4.2 vs 1.6-2.0 CPU-s per step without).
     """
     model, flags = _cpuinfo()
-    try:  # with AMD's core generation and family/model: 'AMD EPYC' alone names Zen 1 to Zen 4
-        from baku.train.precision import _proc_model
-
-        with open("/proc/cpuinfo") as f:
-            model = _proc_model(f.read()) or model
-    except (ImportError, OSError):  # the client-only environment has no baku
-        pass
     info = {"cpu": model, "cores": os.cpu_count(), "flags": {f: f in flags for f in FLAGS},
             "python": platform.python_version(), "platform": platform.platform()}
     info["native_bf16"] = info["flags"]["avx512_bf16"] or info["flags"]["amx_bf16"]

@@ -42,10 +42,10 @@ from typing import Callable
 from baku.kernels import cache
 
 _DIR = Path(__file__).parent
-_SOURCES = [_DIR / "norm_act.c", _DIR / "spatial_softmax.c"]
 # Compilation units: norm_act.c once per element type (see instantiate.h), so that they build in parallel.
 _UNITS = [(_DIR / "norm_act.c", ["-DBAKU_ONLY_BF16"]), (_DIR / "norm_act.c", ["-DBAKU_ONLY_F32"]),
           (_DIR / "spatial_softmax.c", [])]
+_SOURCES = list(dict.fromkeys(src for src, _ in _UNITS))
 _HEADERS = [_DIR / n for n in ("common.h", "instantiate.h", "norm_act_body.h", "spatial_softmax_body.h")]
 # -O2 with the vectorizer: as fast here as -O3 (108 ms of kernels per LIBERO step) and compiles in
 # ~7 s instead of ~13 (-O3 fully unrolls the 64/128-channel loops).
