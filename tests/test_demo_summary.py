@@ -34,6 +34,12 @@ def test_paper_config_in_bf16(tmp_path):
     assert text.startswith("# baku demo: BAKU on Meta-World from pixels")
 
 
+def test_narrower_image_encoder_is_named_and_not_called_the_papers(tmp_path):
+    text = _summary(tmp_path, ["train.precision=fp32", "model.encoder_width=32"], 84, "fast")
+    assert "image encoder width 32 (the paper: 64)" in text and "the paper's architecture" not in text
+    assert "image encoder width" not in _summary(tmp_path, ["train.precision=fp32"], 84, "fast")
+
+
 def test_state_run_is_not_called_pixels(tmp_path):
     text = _summary(tmp_path, ["data.obs=state", "train.precision=fp32"], 0, "fast")
     assert "state observations" in text and "pixels" not in text.split("\n")[0]
