@@ -12,6 +12,7 @@ setup:
 demo: setup
 	$(VENV)/bin/baku demo
 
-# The whole test suite, one torch thread per process (2-core machines oversubscribe easily).
+# The whole test suite in 2 worker processes of one torch thread each (2-core machines oversubscribe
+# easily); a test file stays on one worker, so its module fixtures are built once.
 test: setup
-	OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -p no:cacheprovider
+	OMP_NUM_THREADS=1 $(VENV)/bin/python -m pytest -p no:cacheprovider -n 2 --dist loadfile

@@ -153,6 +153,14 @@ def _policy_process(conn, name: str, ck: str, threads: int, export: str, variant
         conn.send(run_episode(p, obs, block, warm))
 
 
+def _recv(conn, name: str):
+    try:
+        return conn.recv()
+    except EOFError:
+        raise RuntimeError(f"{name}: its policy process died (its traceback is above; a spawned child must be able "
+                           "to import this script: run it as `python benchmarks/runtime_latency.py`)") from None
+
+
 def compare(ck, threads: int, steps: int, block: int = 100, block_warmup: int = 5, variants: dict | None = None,
             no_spin: bool = False, local: bool = False, processes: bool = False) -> dict:
     """Every policy runs whole episodes in turn, the order rotated each round, until each has ``steps`` timed
@@ -182,14 +190,15 @@ def compare(ck, threads: int, steps: int, block: int = 100, block_warmup: int = 
             proc = ctx.Process(target=_policy_process, args=(b, k, str(ck), threads, str(export), variants),
                                daemon=True)
             proc.start()
+            b.close()  # the child holds its own end: if it dies, recv() here ends with EOFError, not a hang
             procs.append(proc)
             conns.append(a)
-            if a.recv()[0] != "ready":
+            if _recv(a, k)[0] != "ready":
                 raise RuntimeError(f"{k}: its process did not start")
 
-            def run(obs, block, warm, conn=a):
+            def run(obs, block, warm, conn=a, k=k):
                 conn.send((obs, block, warm))
-                return conn.recv()
+                return _recv(conn, k)
             runners[k] = run
     else:
         pols = {"torch": tp, "onnx": op, **{k: make_policy(k, ck, threads, export, variants, tp) for k in names[2:]}}

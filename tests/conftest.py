@@ -40,3 +40,23 @@ def tiny_checkpoint(tiny_run):
     from baku.train.checkpoint import resolve
 
     return resolve(tiny_run)
+
+
+@pytest.fixture
+def import_benchmark():
+    """Import a script of benchmarks/ as a module, leaving sys.path exactly as it was: several scripts put their
+    own folder first, and a leftover ``benchmarks/`` entry makes ``benchmarks/libero.py`` shadow the LIBERO
+    package in every process spawned later (evaluation workers inherit sys.path)."""
+    import importlib
+    import sys
+    from pathlib import Path
+
+    def load(name: str):
+        saved = sys.path[:]
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+        try:
+            return importlib.import_module(name)
+        finally:
+            sys.path[:] = saved
+
+    return load

@@ -125,12 +125,8 @@ def test_serve_strings_and_off_switch_never_touch_the_disk(disk_cache, monkeypat
     assert not disk_cache.exists() or not list(disk_cache.glob("*.npy"))
 
 
-def test_quickstart_benchmark_runs_readme_commands_verbatim():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import quickstart
-    finally:
-        sys.path.pop(0)
+def test_quickstart_benchmark_runs_readme_commands_verbatim(import_benchmark):
+    quickstart = import_benchmark("quickstart")
     readme = (ROOT / "README.md").read_text()
     block = re.search(r"## Quickstart\n\n```bash\n(.*?)```", readme, re.S).group(1)
     lines = [ln.split("#", 1)[0].strip() for ln in block.splitlines()]
@@ -139,17 +135,21 @@ def test_quickstart_benchmark_runs_readme_commands_verbatim():
     assert [lines.index(c) for c in quickstart.QUICKSTART] == sorted(lines.index(c) for c in quickstart.QUICKSTART)
 
 
-def test_quickstart_results_name_machine_load_and_commands():
+def test_quickstart_results_name_machine_load_and_commands(import_benchmark):
     path = ROOT / "benchmarks" / "results" / "quickstart.json"
     if not path.exists():
         pytest.skip("benchmarks/results/quickstart.json not written yet")
     d = json.loads(path.read_text())
     assert d["header"]["machine"]["cpu"] and "label" in d["header"]["load"]
     cmds = {r["command"] for r in d["rows"]}
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import quickstart
-    finally:
-        sys.path.pop(0)
+    quickstart = import_benchmark("quickstart")
     assert set(quickstart.QUICKSTART) <= cmds
     assert all(r["rc"] == 0 for r in d["rows"])
+
+
+def test_importing_a_benchmark_leaves_sys_path_as_it_was(import_benchmark):
+    """runtime_latency puts its own folder first on import; a leftover benchmarks/ entry would shadow the LIBERO
+    package (benchmarks/libero.py) in evaluation workers spawned by later tests."""
+    before = sys.path[:]
+    rl = import_benchmark("runtime_latency")
+    assert hasattr(rl, "compare") and sys.path == before

@@ -207,14 +207,10 @@ def test_eval_command_with_onnx_runtime(tmp_path, capsys):
         assert a["seed"] == b["seed"] and a["length"] == b["length"] and a["success"] == b["success"]
 
 
-def test_latency_benchmark_alternates_whole_episodes(setup, monkeypatch):
+def test_latency_benchmark_alternates_whole_episodes(setup, monkeypatch, import_benchmark):
     """benchmarks/runtime_latency.py: every policy runs whole episodes in turn (the first steps of each untimed),
     the order rotating each round, and the variants' actions are compared with torch's."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    try:
-        import runtime_latency as rl
-    finally:
-        sys.path.pop(0)
+    rl = import_benchmark("runtime_latency")
     ck, export, _ = setup
     assert rl.parse_variants("1t:threads=1;d:session.set_denormal_as_zero=1") == {
         "onnx_1t": {"threads": "1"}, "onnx_d": {"session.set_denormal_as_zero": "1"}}
@@ -238,14 +234,13 @@ def test_latency_benchmark_alternates_whole_episodes(setup, monkeypatch):
     assert out["max_abs_action_diff"] < 1e-4 and out["max_abs_action_diff_by_variant"]["onnx_1t"] < 1e-4
 
 
-def test_latency_benchmark_in_one_process_per_policy(setup):
+def test_latency_benchmark_in_one_process_per_policy(setup, monkeypatch):
     """--processes: each policy runs its episodes in its own spawned process; the parent still alternates
     whole episodes and compares the children's actions with torch's."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    try:
-        import runtime_latency as rl
-    finally:
-        sys.path.pop(0)
+    # spawned children import the script by module name, as `python benchmarks/runtime_latency.py` lets them;
+    # monkeypatch puts sys.path back afterwards (a leftover entry would shadow LIBERO in later tests' workers)
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import runtime_latency as rl
     ck, _, _ = setup
     out = rl.compare(ck, threads=1, steps=3, block=3, block_warmup=1, processes=True)
     assert out["processes"] == "one per policy" and out["episodes_per_policy"] == 2
