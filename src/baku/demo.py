@@ -6,7 +6,8 @@ so that ``make demo`` with its set-up stays near 30 minutes):
 1. **collect** scripted-expert demonstrations for the MT10 tasks at 84x84 (fast render setting:
    shadows, reflections, MSAA off), in parallel worker processes;
 2. **train** the paper's BAKU architecture (FiLM ResNet-18 stem + 2 stages, 8-layer GPT trunk, MLP
-   head, chunk 10, temporal ensembling) for as many steps as the budget leaves after collection and
+   head, chunk 10, temporal ensembling; the image encoder at half width where training runs in fp32,
+   see ``encoder_width``) for as many steps as the budget leaves after collection and
    a reserve for evaluation (``train.time_limit_min``; a fixed ``--steps`` instead when ``--minutes 0``),
    so that a slower CPU trains fewer steps rather than overrunning;
 3. **evaluate** 10 episodes per task on evaluation seeds disjoint from the demonstrations;
@@ -89,7 +90,42 @@ def check_budget(dc: DemoConfig) -> None:
         raise BudgetError("--minutes 0 (no budget) needs a step count: give --steps N")
 
 
-def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 0.0):
+FP32_ENCODER_WIDTH = 32
+"""The demo's image-encoder width where training runs in fp32 (a CPU without native bf16): compute-bound there,
+so half the paper's width (~2x the steps in the same minutes) is the better trade. Measured on an AMD EPYC Zen 3,
+25-min budget: width 64 0.57 (1,580 steps), 32 0.63 (3,499 steps); width 64 at 41.5 min of training 0.62."""
+
+
+def encoder_width(dc: DemoConfig, cfg, out: Path, precision: tuple[str, str] | None = None) -> tuple[int, str]:
+    """The image-encoder width the demo trains with, and why. A width given in the overrides wins; a run being
+    resumed keeps its own; otherwise the paper's 64 where training runs in bf16 (CPU with native bf16, or a GPU)
+    and FP32_ENCODER_WIDTH where it runs in fp32. ``precision``: (resolved precision, reason), injected by
+    tests; resolved from ``cfg.train`` as the trainer will when None."""
+    if any(o.split("=", 1)[0].strip() == "model.encoder_width" for o in dc.overrides):
+        return cfg.model.encoder_width, "model.encoder_width given"
+    existing = out / "train" / "config.json"
+    if existing.exists():
+        width = json.loads(existing.read_text()).get("model", {}).get("encoder_width", 64)
+        return width, "the width of the run being resumed"
+    if precision is None:
+        from baku.train.precision import resolve_precision
+
+        device = cfg.train.device
+        if device == "auto":
+            import torch
+
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        p = resolve_precision(cfg.train.precision, device, kernels_available=False)
+        precision = (p.precision, p.reason)
+    if precision[0] == "bf16":
+        return 64, f"the paper's width; training runs in bf16 ({precision[1]})"
+    return FP32_ENCODER_WIDTH, (f"training runs in fp32 ({precision[1]}): compute-bound, so half the paper's 64, "
+                                "which trains ~2x the steps in the same minutes (docs/metaworld.md)")
+
+
+def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 0.0,
+                 precision: tuple[str, str] | None = None):
+    """The training config of the demo and why its image encoder has the width it has."""
     from baku.config import apply_overrides, preset
 
     steps = dc.steps or MAX_STEPS
@@ -100,7 +136,9 @@ def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 
                  f"train.log_every={max(10, min(100, steps // 60))}", f"model.image_size={dc.image_size}",
                  f"train.time_limit_min={time_limit_min:.2f}", f"train.progress={str(dc.progress).lower()}",
                  *dc.overrides]
-    return apply_overrides(cfg, overrides)
+    cfg = apply_overrides(cfg, overrides)
+    width, why = encoder_width(dc, cfg, out, precision)
+    return apply_overrides(cfg, [f"model.encoder_width={width}"]), why
 
 
 EVAL_MARGIN_S = 45.0
@@ -171,7 +209,8 @@ def run_demo(dc: DemoConfig) -> dict:
         print(f"== budget {dc.minutes:g} min: collection took {plan['collect_and_setup_s']:.0f} s, "
               f"{plan['eval_reserve_s']:.0f} s kept for evaluation; training gets {plan['time_limit_min']:.1f} min",
               flush=True)
-    cfg = train_config(dc, data, out, plan["time_limit_min"])
+    cfg, width_why = train_config(dc, data, out, plan["time_limit_min"])
+    print(f"== image encoder width {cfg.model.encoder_width}: {width_why}", flush=True)
     done = trained_steps(run_dir)
     if done >= cfg.train.steps:
         print(f"== train: {run_dir} already has step {done}; skipping")
@@ -205,6 +244,7 @@ def run_demo(dc: DemoConfig) -> dict:
                          "config": str(report / "config.json")},
                "machine": f"{cpu_info().describe()}; {os.cpu_count()} CPUs",
                "torch_threads": cfg.train.threads or os.cpu_count(),
+               "encoder_width": {"width": cfg.model.encoder_width, "why": width_why},
                # this invocation's steps over its training time: a resumed run's earlier steps are not in it
                "train_samples_per_s": (round((steps - done) * dc.batch_size / timings["train"], 1)
                                        if timings.get("train") else None)}
