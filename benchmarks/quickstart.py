@@ -83,7 +83,10 @@ def train_rate(folder: Path) -> dict:
     rates = [r["samples_per_s"] for r in rows if "samples_per_s" in r]
     return {"train_s": rows[-1].get("train_s") if rows else None,
             "samples_per_s_median": sorted(rates)[len(rates) // 2] if rates else None,
-            "threads": cfg["train"]["threads"], "precision": cfg["train"]["precision"],
+            # train.threads (0 = every core) and the count the thread governor ran the last logged step at
+            "threads": cfg["train"]["threads"], "threads_last": next((r["threads"] for r in reversed(rows)
+                                                                     if "threads" in r), None),
+            "precision": cfg["train"]["precision"],
             "steps": cfg["train"]["steps"]}
 
 
@@ -151,7 +154,8 @@ def main() -> int:
     print(f"# {machine['cpu']}, {machine['cores']} cores, native bf16 {machine['native_bf16']}; {load['label']}")
     print(f"{'pass':5s} {'what':28s} {'wall s':>7s} {'rc':>3s} {'load':>11s}  command")
     for r in rows:
-        extra = (f"  [{r['steps']} steps, {r['threads']} thread(s), {r['precision']}, "
+        threads = r.get("threads_last") or r.get("threads") or "all"
+        extra = (f"  [{r['steps']} steps, {threads} thread(s), {r['precision']}, "
                  f"{r['samples_per_s_median']:.0f} samples/s]" if r.get("samples_per_s_median") else "")
         print(f"{r['pass']:5s} {r['what'][:28]:28s} {r['wall_s']:7.2f} {r['rc']:3d} "
               f"{r['load1_before']:5.2f}>{r['load1_after']:<5.2f}  {r['command']}{extra}")

@@ -153,3 +153,16 @@ def test_importing_a_benchmark_leaves_sys_path_as_it_was(import_benchmark):
     before = sys.path[:]
     rl = import_benchmark("runtime_latency")
     assert hasattr(rl, "compare") and sys.path == before
+
+
+def test_quickstart_rate_reports_the_threads_the_governor_ran(tmp_path, import_benchmark):
+    """train.threads=0 means every core: the table shows the count the last logged step ran at, not 0."""
+    quickstart = import_benchmark("quickstart")
+    run = tmp_path / "runs" / "tiny-1"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"train": {"threads": 0, "precision": "fp32", "steps": 3}}))
+    rows = [{"step": 1, "samples_per_s": 10.0, "threads": 2}, {"step": 2, "samples_per_s": 30.0, "threads": 1},
+            {"step": 3, "samples_per_s": 20.0, "train_s": 4.5}]
+    (run / "log.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    r = quickstart.train_rate(tmp_path)
+    assert r["threads"] == 0 and r["threads_last"] == 1 and r["samples_per_s_median"] == 20.0 and r["train_s"] == 4.5
