@@ -96,26 +96,22 @@ so half the paper's width (~2x the steps in the same minutes) is the better trad
 25-min budget: width 64 0.57 (1,580 steps), 32 0.63 (3,499 steps); width 64 at 41.5 min of training 0.62."""
 
 
-def encoder_width(dc: DemoConfig, cfg, out: Path, precision: tuple[str, str] | None = None) -> tuple[int, str]:
+def encoder_width(dc: DemoConfig, cfg, precision: tuple[str, str] | None = None) -> tuple[int, str]:
     """The image-encoder width the demo trains with, and why. A width given in the overrides wins; a run being
     resumed keeps its own; otherwise the paper's 64 where training runs in bf16 (CPU with native bf16, or a GPU)
     and FP32_ENCODER_WIDTH where it runs in fp32. ``precision``: (resolved precision, reason), injected by
     tests; resolved from ``cfg.train`` as the trainer will when None."""
     if any(o.split("=", 1)[0].strip() == "model.encoder_width" for o in dc.overrides):
         return cfg.model.encoder_width, "model.encoder_width given"
-    existing = out / "train" / "config.json"
+    existing = Path(cfg.train.out_dir) / cfg.train.run_name / "config.json"
     if existing.exists():
         width = json.loads(existing.read_text()).get("model", {}).get("encoder_width", 64)
         return width, "the width of the run being resumed"
     if precision is None:
+        from baku.train.loop import device_type
         from baku.train.precision import resolve_precision
 
-        device = cfg.train.device
-        if device == "auto":
-            import torch
-
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        p = resolve_precision(cfg.train.precision, device, kernels_available=False)
+        p = resolve_precision(cfg.train.precision, device_type(cfg.train.device), kernels_available=False)
         precision = (p.precision, p.reason)
     if precision[0] == "bf16":
         return 64, f"the paper's width; training runs in bf16 ({precision[1]})"
@@ -137,7 +133,7 @@ def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 
                  f"train.time_limit_min={time_limit_min:.2f}", f"train.progress={str(dc.progress).lower()}",
                  *dc.overrides]
     cfg = apply_overrides(cfg, overrides)
-    width, why = encoder_width(dc, cfg, out, precision)
+    width, why = encoder_width(dc, cfg, precision)
     return apply_overrides(cfg, [f"model.encoder_width={width}"]), why
 
 

@@ -34,6 +34,12 @@ from baku.train.memory import retain_freed_memory
 from baku.train.precision import resolve_precision
 
 
+def device_type(device_pref: str) -> str:
+    """``train.device`` as the kind of device training runs on: 'cuda' or 'cpu' ('auto': CUDA where available)."""
+    use_cuda = torch.cuda.is_available() if device_pref == "auto" else device_pref.startswith("cuda")
+    return "cuda" if use_cuda else "cpu"
+
+
 def _dist_setup(device_pref: str, batch_size: int) -> tuple[int, int, torch.device]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -42,7 +48,7 @@ def _dist_setup(device_pref: str, batch_size: int) -> tuple[int, int, torch.devi
         raise ConfigError(f"train.batch_size={batch_size} is the global batch and must divide by the world size "
                           f"{world} (each rank takes an equal shard); use a multiple of {world}, e.g. "
                           f"train.batch_size={max(world, batch_size // world * world)}")
-    use_cuda = torch.cuda.is_available() if device_pref == "auto" else device_pref.startswith("cuda")
+    use_cuda = device_type(device_pref) == "cuda"
     if use_cuda and not torch.cuda.is_available():
         raise RuntimeError("train.device=cuda but no CUDA device is available")
     device = torch.device(f"cuda:{local}" if use_cuda else "cpu")
