@@ -65,9 +65,13 @@ def _cfg(data, out, name, steps, extra=()):
 
 
 def test_resume_continuity(toy_dataset, tmp_path):
-    """N steps in one go == N/2, stop, resume N/2 (weights, optimizer, RNG, data stream)."""
+    """N steps in one go == N/2, stop, resume N/2 (weights, optimizer, RNG, data stream).
+
+    One compute thread: with the default (every core, adaptive) the thread governor may change the team size
+    mid-run when another process is busy (CI runs two test workers), and a different team sums a
+    convolution's gradient in a different order (1 vs 2 threads: 1.7e-4 apart after 16 steps)."""
     extra = ("train.ema=0.9", "train.schedule=cosine", "train.warmup_steps=3", "train.grad_clip=1.0",
-             "train.val_every=4")  # every head, validation, extension: tests/test_resume.py
+             "train.val_every=4", "train.threads=1")  # every head, validation, extension: tests/test_resume.py
     straight = train(_cfg(toy_dataset, tmp_path, "straight", 16, extra))
     half = train(_cfg(toy_dataset, tmp_path, "half", 16, extra), max_steps=8)
     assert (half / "checkpoints" / "latest").read_text() == "step_00000008"
