@@ -105,16 +105,17 @@ def encoder_width(dc: DemoConfig, cfg, precision: tuple[str, str] | None = None)
         return cfg.model.encoder_width, "model.encoder_width given"
     existing = Path(cfg.train.out_dir) / cfg.train.run_name / "config.json"
     if existing.exists():
-        width = json.loads(existing.read_text()).get("model", {}).get("encoder_width", 64)
-        return width, "the width of the run being resumed"
+        from baku.config import from_dict
+
+        return from_dict(json.loads(existing.read_text())).model.encoder_width, "the width of the run being resumed"
     if precision is None:
         from baku.train.loop import device_type
         from baku.train.precision import resolve_precision
 
         p = resolve_precision(cfg.train.precision, device_type(cfg.train.device), kernels_available=False)
         precision = (p.precision, p.reason)
-    if precision[0] == "bf16":
-        return 64, f"the paper's width; training runs in bf16 ({precision[1]})"
+    if precision[0] == "bf16":  # the preset's width, the paper's
+        return cfg.model.encoder_width, f"the paper's width; training runs in bf16 ({precision[1]})"
     return FP32_ENCODER_WIDTH, (f"training runs in fp32 ({precision[1]}): compute-bound, so half the paper's 64, "
                                 "which trains ~2x the steps in the same minutes (docs/metaworld.md)")
 
