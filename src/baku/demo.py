@@ -88,6 +88,8 @@ def check_budget(dc: DemoConfig) -> None:
         raise BudgetError(f"--minutes={dc.minutes:g} and --steps={dc.steps} must be >= 0")
     if dc.minutes == 0 and dc.steps == 0:
         raise BudgetError("--minutes 0 (no budget) needs a step count: give --steps N")
+    if dc.image_size < 16:
+        raise BudgetError(f"--image-size={dc.image_size}: must be >= 16 (the image encoder downsamples by 8)")
 
 
 FP32_ENCODER_WIDTH = 32
@@ -158,6 +160,14 @@ def eval_reserve_s(tasks: list[str], episodes: int, workers: int, collect_steps_
     return steps / max(rate, 10.0) + EVAL_MARGIN_S
 
 
+def collect_config(dc: DemoConfig, data: Path):
+    """The demonstrations the demo collects: its tasks, count, image size and starts, in the fast render setting."""
+    from baku.suites.collect import CollectConfig
+
+    return CollectConfig(suite="metaworld", tasks=dc.tasks, demos=dc.demos, image_size=dc.image_size, out=str(data),
+                         workers=dc.workers, render="fast", starts=dc.starts)
+
+
 def plan_training(dc: DemoConfig, out: Path, elapsed_s: float, tasks: list[str], collect_rate: float) -> dict:
     """The training time limit (minutes) for this budget, planned once and kept in ``out/plan.json`` so
     that a re-run resumes to the same budget instead of re-planning with the collection already done."""
@@ -184,7 +194,7 @@ def run_demo(dc: DemoConfig) -> dict:
     from baku.eval.report import success_curve, training_curve, write_report
     from baku.eval.runner import EvalConfig, evaluate_policy
     from baku.policy import Policy
-    from baku.suites.collect import CollectConfig, collect
+    from baku.suites.collect import collect
     from baku.suites.metaworld import seen_starts
     from baku.train.checkpoint import trained_steps
     from baku.train.loop import train
@@ -197,8 +207,7 @@ def run_demo(dc: DemoConfig) -> dict:
     timings: dict[str, float] = {}
     t_all, started_s = time.perf_counter(), process_age_s()
     timings["start-up"] = started_s
-    ccfg = CollectConfig(suite="metaworld", tasks=dc.tasks, demos=dc.demos, image_size=dc.image_size, out=str(data),
-                         workers=dc.workers, render="fast", starts=dc.starts)
+    ccfg = collect_config(dc, data)
     collected = _stage("collect demonstrations", timings, lambda: collect(ccfg, progress=dc.progress))
     plan = plan_training(dc, out, time.perf_counter() - t_all + started_s, list(ccfg.tasks),
                          collected.get("steps_per_s", 0.0))

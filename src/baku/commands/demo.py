@@ -28,6 +28,9 @@ def add_parser(sub) -> None:
                    help=f"a fixed number of training steps instead of the time budget (e.g. {DEFAULT_STEPS}; the "
                         "paper: 600000); reproducible across machines, unlike --minutes")
     p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--image-size", type=int, default=d.image_size,
+                   help=f"camera image side in pixels, for collection, training and evaluation (default "
+                        f"{d.image_size}, the paper's; >= 16)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="evaluation episodes per task")
     p.add_argument("--workers", type=int, default=d.workers, help="collection/evaluation worker processes")
     p.add_argument("--videos", type=int, default=d.videos, help="videos per task")
@@ -50,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
 
     minutes = args.minutes if args.minutes is not None else (0.0 if args.steps else DemoConfig.minutes)
     dc = DemoConfig(out=args.out, tasks=args.tasks, demos=args.demos, steps=args.steps or 0, minutes=minutes,
-                    batch_size=args.batch_size,
+                    batch_size=args.batch_size, image_size=args.image_size,
                     episodes=args.episodes, workers=args.workers, videos=args.videos, success=args.success,
                     starts=args.starts,
                     overrides=tuple(args.overrides), progress=not args.no_progress)
