@@ -12,8 +12,8 @@ def add_parser(sub) -> None:
     d = DemoConfig()
     p = sub.add_parser("demo", help="end to end on Meta-World: collect, train BAKU from pixels, evaluate, report",
                        description="Collect scripted-expert Meta-World demonstrations (MT10 by default), train "
-                                   "BAKU from 84x84 pixels for as long as the time budget allows, evaluate 10 "
-                                   "episodes per task and write a report folder. The whole command keeps to "
+                                   "BAKU from pixels (84x84 unless --image-size) for as long as the time budget "
+                                   "allows, evaluate 10 episodes per task and write a report folder. The whole command keeps to "
                                    f"--minutes (default {DEFAULT_MINUTES:g}): a slower CPU trains fewer steps. "
                                    "Re-running resumes.")
     p.add_argument("--out", default=d.out, help=f"output folder (default {d.out})")
