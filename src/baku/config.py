@@ -440,6 +440,10 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
     return cfg
 
 
+MIN_IMAGE_SIZE = 16
+"""The smallest image side the encoder takes: it downsamples by 8 before its spatial softmax."""
+
+
 def validate(cfg: Config) -> None:
     checks = [
         (cfg.data.history >= 1, "data.history must be >= 1"),
@@ -464,9 +468,9 @@ def validate(cfg: Config) -> None:
         (0 <= cfg.train.ema < 1, "train.ema must be in [0, 1)"),
         (cfg.train.init_strict or bool(cfg.train.init_from.strip()),
          "train.init_strict=false has no effect without train.init_from=CHECKPOINT"),
-        (cfg.model.image_size == 0 or cfg.model.image_size >= 16,
-         f"model.image_size={cfg.model.image_size}: use 0 (the dataset's size) or >= 16 (the encoder downsamples by 8 "
-         f"before its spatial softmax)"),
+        (cfg.model.image_size == 0 or cfg.model.image_size >= MIN_IMAGE_SIZE,
+         f"model.image_size={cfg.model.image_size}: use 0 (the dataset's size) or >= {MIN_IMAGE_SIZE} (the encoder "
+         "downsamples by 8 before its spatial softmax)"),
         (cfg.model.encoder_width >= 8 and cfg.model.encoder_width % 8 == 0,
          f"model.encoder_width={cfg.model.encoder_width} must be a positive multiple of 8 (GroupNorm's 8 groups)"),
         (cfg.model.hidden_dim % max(cfg.model.n_head, 1) == 0, "model.hidden_dim must be divisible by model.n_head"),

@@ -88,8 +88,11 @@ def check_budget(dc: DemoConfig) -> None:
         raise BudgetError(f"--minutes={dc.minutes:g} and --steps={dc.steps} must be >= 0")
     if dc.minutes == 0 and dc.steps == 0:
         raise BudgetError("--minutes 0 (no budget) needs a step count: give --steps N")
-    if dc.image_size < 16:
-        raise BudgetError(f"--image-size={dc.image_size}: must be >= 16 (the image encoder downsamples by 8)")
+    from baku.config import MIN_IMAGE_SIZE
+
+    if dc.image_size < MIN_IMAGE_SIZE:  # before collection renders at that size, not at training
+        raise BudgetError(f"--image-size={dc.image_size}: must be >= {MIN_IMAGE_SIZE} (the image encoder downsamples "
+                          "by 8)")
 
 
 FP32_ENCODER_WIDTH = 32

@@ -6,6 +6,7 @@ import argparse
 
 
 def add_parser(sub) -> None:
+    from baku.config import MIN_IMAGE_SIZE
     from baku.demo import DEFAULT_DEMOS, DEFAULT_MINUTES, DEFAULT_STEPS, DemoConfig
     from baku.suites.metaworld_tasks import START_PROTOCOLS
 
@@ -13,7 +14,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="end to end on Meta-World: collect, train BAKU from pixels, evaluate, report",
                        description="Collect scripted-expert Meta-World demonstrations (MT10 by default), train "
                                    "BAKU from pixels (84x84 unless --image-size) for as long as the time budget "
-                                   "allows, evaluate 10 episodes per task and write a report folder. The whole command keeps to "
+                                   "allows, evaluate 10 episodes per task and write a report folder. The whole "
+                                   "command keeps to "
                                    f"--minutes (default {DEFAULT_MINUTES:g}): a slower CPU trains fewer steps. "
                                    "Re-running resumes.")
     p.add_argument("--out", default=d.out, help=f"output folder (default {d.out})")
@@ -30,7 +32,7 @@ def add_parser(sub) -> None:
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--image-size", type=int, default=d.image_size,
                    help=f"camera image side in pixels, for collection, training and evaluation (default "
-                        f"{d.image_size}, the paper's; >= 16)")
+                        f"{d.image_size}, the paper's; >= {MIN_IMAGE_SIZE})")
     p.add_argument("--episodes", type=int, default=d.episodes, help="evaluation episodes per task")
     p.add_argument("--workers", type=int, default=d.workers, help="collection/evaluation worker processes")
     p.add_argument("--videos", type=int, default=d.videos, help="videos per task")
