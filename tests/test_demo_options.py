@@ -35,3 +35,10 @@ def test_image_size_reaches_collection_and_training(monkeypatch, tmp_path):
 def test_too_small_image_size_is_refused_naming_the_option():
     with pytest.raises(BudgetError, match="--image-size=8"):
         check_budget(DemoConfig(image_size=8))
+
+
+def test_render_setting_reaches_collection(monkeypatch, tmp_path):
+    dc = _parsed(monkeypatch, ["--render", "lowpoly", "--out", str(tmp_path)])
+    assert collect_config(dc, tmp_path / "data").render == "lowpoly"
+    default = _parsed(monkeypatch, ["--out", str(tmp_path)])
+    assert collect_config(default, tmp_path / "data").render == DemoConfig.render

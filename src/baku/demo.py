@@ -47,6 +47,8 @@ class DemoConfig:
     batch_size: int = 64
     episodes: int = 10
     image_size: int = 84
+    render: str = "fast"
+    """Render setting of collection and hence of evaluation (``baku.suites.render``)."""
     workers: int = min(2, os.cpu_count() or 1)
     videos: int = 2
     starts: str = "random"
@@ -164,11 +166,11 @@ def eval_reserve_s(tasks: list[str], episodes: int, workers: int, collect_steps_
 
 
 def collect_config(dc: DemoConfig, data: Path):
-    """The demonstrations the demo collects: its tasks, count, image size and starts, in the fast render setting."""
+    """The demonstrations the demo collects: its tasks, count, image size, render setting and starts."""
     from baku.suites.collect import CollectConfig
 
     return CollectConfig(suite="metaworld", tasks=dc.tasks, demos=dc.demos, image_size=dc.image_size, out=str(data),
-                         workers=dc.workers, render="fast", starts=dc.starts)
+                         workers=dc.workers, render=dc.render, starts=dc.starts)
 
 
 def plan_training(dc: DemoConfig, out: Path, elapsed_s: float, tasks: list[str], collect_rate: float) -> dict:

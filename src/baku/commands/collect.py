@@ -7,6 +7,7 @@ import argparse
 
 def add_parser(sub) -> None:
     from baku.suites.metaworld_tasks import START_PROTOCOLS
+    from baku.suites.render import RENDER_SETTINGS
 
     p = sub.add_parser("collect", help="record scripted-expert demonstrations (Meta-World) into a dataset",
                        description="Record scripted-expert demonstrations into a baku dataset. Resumable: re-run "
@@ -24,9 +25,10 @@ def add_parser(sub) -> None:
     p.add_argument("--workers", type=int, default=1,
                    help="worker processes, each with its own renderer (1 = in this process; on 2 cores more rarely "
                         "helps)")
-    p.add_argument("--render", choices=["fast", "default"], default="fast",
-                   help="fast: shadows, reflections and MSAA off (~10x faster on CPU); default: MuJoCo's visuals. "
-                        "Evaluation uses the same setting as the dataset")
+    p.add_argument("--render", choices=list(RENDER_SETTINGS), default="fast",
+                   help="fast: shadows, reflections and MSAA off (~10x faster on CPU); lowpoly: fast with meshes "
+                        "drawn at about a tenth of their triangles (~2x faster again on Meta-World, physics "
+                        "untouched); default: MuJoCo's visuals. Evaluation uses the same setting as the dataset")
     p.add_argument("--camera", default=None, help="override the per-task camera (corner/corner3) for every task")
     p.add_argument("--tail", type=int, default=5, help="steps recorded after the first success")
     p.add_argument("--starts", choices=START_PROTOCOLS, default=None,

@@ -9,6 +9,7 @@ def add_parser(sub) -> None:
     from baku.config import MIN_IMAGE_SIZE
     from baku.demo import DEFAULT_DEMOS, DEFAULT_MINUTES, DEFAULT_STEPS, DemoConfig
     from baku.suites.metaworld_tasks import START_PROTOCOLS
+    from baku.suites.render import RENDER_SETTINGS
 
     d = DemoConfig()
     p = sub.add_parser("demo", help="end to end on Meta-World: collect, train BAKU from pixels, evaluate, report",
@@ -33,6 +34,9 @@ def add_parser(sub) -> None:
     p.add_argument("--image-size", type=int, default=d.image_size,
                    help=f"camera image side in pixels, for collection, training and evaluation (default "
                         f"{d.image_size}, the paper's; >= {MIN_IMAGE_SIZE})")
+    p.add_argument("--render", choices=list(RENDER_SETTINGS), default=d.render,
+                   help=f"render setting of collection and evaluation (default {d.render}; lowpoly: meshes drawn "
+                        "at about a tenth of their triangles, ~2x faster renders; see baku collect --help)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="evaluation episodes per task")
     p.add_argument("--workers", type=int, default=d.workers, help="collection/evaluation worker processes")
     p.add_argument("--videos", type=int, default=d.videos, help="videos per task")
@@ -55,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
 
     minutes = args.minutes if args.minutes is not None else (0.0 if args.steps else DemoConfig.minutes)
     dc = DemoConfig(out=args.out, tasks=args.tasks, demos=args.demos, steps=args.steps or 0, minutes=minutes,
-                    batch_size=args.batch_size, image_size=args.image_size,
+                    batch_size=args.batch_size, image_size=args.image_size, render=args.render,
                     episodes=args.episodes, workers=args.workers, videos=args.videos, success=args.success,
                     starts=args.starts,
                     overrides=tuple(args.overrides), progress=not args.no_progress)

@@ -1,13 +1,16 @@
 """Headless MuJoCo rendering: backend selection, render settings, clear errors.
 
 Render settings are part of a dataset's identity: a policy trained on images rendered one
-way is evaluated on images rendered the same way. Two settings:
+way is evaluated on images rendered the same way. Three settings:
 
 - ``default``: MuJoCo's visuals as the model file defines them (shadows, reflections, 4x MSAA).
 - ``fast``: shadows, reflections and multisampling off, switched on the *model* before the
   first render (``light_castshadow``, ``mat_reflectance``, ``vis.quality.offsamples``).
   ~10-15x faster on a CPU (Mesa llvmpipe). Switching the viewer's scene flags instead gave
   all-black frames for the second env of a process, so we never do that.
+- ``lowpoly``: ``fast`` and, in addition, every mesh drawn with about a tenth of its
+  triangles (``baku.suites.lowpoly``; the physics is untouched): ~2x faster again on
+  Meta-World, where the Sawyer's meshes are most of a frame's cost.
 
 The backend is chosen by ``MUJOCO_GL`` before ``mujoco`` is imported; we default it to
 ``egl`` (an unset value makes MuJoCo-based packages try ``glfw``, which needs a display).
@@ -33,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-RENDER_SETTINGS = ("fast", "default")
+RENDER_SETTINGS = ("fast", "default", "lowpoly")
 WORKING_BACKENDS = {
     "egl": "libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0",
     "osmesa": "libosmesa6",
@@ -89,10 +92,13 @@ def apply_render_setting(model, setting: str) -> None:
     """Switch a MjModel's visuals for ``setting``; must run before the first render."""
     if setting not in RENDER_SETTINGS:
         raise ValueError(f"unknown render setting {setting!r}; choose one of {list(RENDER_SETTINGS)}")
-    if setting == "fast":
+    if setting in ("fast", "lowpoly"):
         model.light_castshadow[:] = 0
         model.mat_reflectance[:] = 0
         model.vis.quality.offsamples = 0
+    if setting == "lowpoly":
+        from baku.suites.lowpoly import simplify_render_meshes
+        simplify_render_meshes(model)
 
 
 def _gl_backend() -> str:
