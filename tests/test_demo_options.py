@@ -38,7 +38,7 @@ def test_too_small_image_size_is_refused_naming_the_option():
 
 
 def test_render_setting_reaches_collection(monkeypatch, tmp_path):
-    dc = _parsed(monkeypatch, ["--render", "lowpoly", "--out", str(tmp_path)])
-    assert collect_config(dc, tmp_path / "data").render == "lowpoly"
+    dc = _parsed(monkeypatch, ["--render", "fast", "--out", str(tmp_path)])
+    assert collect_config(dc, tmp_path / "data").render == "fast"
     default = _parsed(monkeypatch, ["--out", str(tmp_path)])
-    assert collect_config(default, tmp_path / "data").render == DemoConfig.render
+    assert collect_config(default, tmp_path / "data").render == "lowpoly"

@@ -77,5 +77,11 @@ def test_demo_plans_training_from_the_budget(tmp_path):
     assert reserve == pytest.approx(steps / 45.0 + 45.0)
     # No measured collection rate (a reused dataset that recorded none): 20 steps/s per worker.
     assert eval_reserve_s(tasks, 10, 2, collect_steps_per_s=0.0) == pytest.approx(steps / 40.0 + 45.0)
+    # lowpoly collects faster than it evaluates: a quarter of its collection rate
+    assert eval_reserve_s(tasks, 10, 2, 100.0, render="lowpoly") == pytest.approx(steps / 25.0 + 45.0)
+    (tmp_path / "low").mkdir()
+    low = plan_training(DemoConfig(out=str(tmp_path / "low"), minutes=20.0, episodes=10, workers=2, render="lowpoly"),
+                        tmp_path / "low", elapsed_s=120.0, tasks=tasks, collect_rate=100.0)
+    assert low["eval_reserve_s"] == pytest.approx(steps / 25.0 + 45.0, abs=0.1)
     with pytest.raises(BudgetError, match="--minutes 2 leaves"):
         plan_training(DemoConfig(minutes=2.0), tmp_path / "other", 100.0, tasks, 100.0)

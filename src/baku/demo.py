@@ -3,8 +3,8 @@
 ``baku demo`` on a 2-core CPU machine, end to end within a wall-clock budget (``--minutes``, default 25,
 so that ``make demo`` with its set-up stays near 30 minutes):
 
-1. **collect** scripted-expert demonstrations for the MT10 tasks at 84x84 (fast render setting:
-   shadows, reflections, MSAA off), in parallel worker processes;
+1. **collect** scripted-expert demonstrations for the MT10 tasks at 84x84 (lowpoly render setting:
+   shadows, reflections, MSAA off, meshes drawn at a tenth of their triangles), in parallel worker processes;
 2. **train** the paper's BAKU architecture (FiLM ResNet-18 stem + 2 stages, 8-layer GPT trunk, MLP
    head, chunk 10, temporal ensembling; the image encoder at half width where training runs in fp32,
    see ``encoder_width``) for as many steps as the budget leaves after collection and
@@ -47,8 +47,10 @@ class DemoConfig:
     batch_size: int = 64
     episodes: int = 10
     image_size: int = 84
-    render: str = "fast"
-    """Render setting of collection and hence of evaluation (``baku.suites.render``)."""
+    render: str = "lowpoly"
+    """Render setting of collection and hence of evaluation (``baku.suites.render``). ``lowpoly`` (fast, with the
+    meshes drawn at a tenth of their triangles) collected 2.4x and evaluated 1.6x faster than ``fast`` on an AMD
+    EPYC Zen 1, leaving training 27% more of the budget, at the same success (docs/metaworld.md)."""
     workers: int = min(2, os.cpu_count() or 1)
     videos: int = 2
     starts: str = "random"
@@ -147,21 +149,27 @@ def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 
 
 EVAL_MARGIN_S = 45.0
 """Start-up of training and evaluation, report and videos: not counted by either clock."""
-EVAL_RATE_OF_COLLECT = 0.45
-"""Evaluation's env steps/s as a fraction of collection's (both with the demo's workers; the policy's inference
-replaces the scripted expert). Seven MT10 demo runs on two CPUs needed 0.43-1.24 for their evaluation to fit;
-0.6 let two of them overrun (an AMD EPYC: 244 s against a 208-s reserve; the Xeon: 189 against 149)."""
+EVAL_RATE_OF_COLLECT = {"fast": 0.45, "default": 0.45, "lowpoly": 0.25}
+"""Evaluation's env steps/s as a fraction of collection's, per render setting (both with the demo's workers; the
+policy's inference replaces the scripted expert). ``fast``: seven MT10 demo runs on two CPUs needed 0.43-1.24 for
+their evaluation to fit; 0.6 let two of them overrun (an AMD EPYC: 244 s against a 208-s reserve; the Xeon: 189
+against 149). ``lowpoly`` renders ~2.3x faster, so inference, which it does not change, is a larger share of an
+evaluation step than of a collection step: on an AMD EPYC Zen 1 collection ran at ~257 steps/s and evaluation at
+59 (0.23), and 0.45 left a 166-s reserve for a 177-s evaluation; 0.25 covers every episode run to its horizon
+at that rate."""
 
 
-def eval_reserve_s(tasks: list[str], episodes: int, workers: int, collect_steps_per_s: float) -> float:
+def eval_reserve_s(tasks: list[str], episodes: int, workers: int, collect_steps_per_s: float,
+                   render: str = "fast") -> float:
     """Seconds to keep for the final evaluation: every episode to its full horizon at EVAL_RATE_OF_COLLECT
-    times the env steps/s collection measured (without a measured rate, 20 steps/s per worker: the slowest of
-    seven demo evaluations ran 21 per worker, the fastest 45), plus EVAL_MARGIN_S."""
+    (of the render setting) times the env steps/s collection measured (without a measured rate, 20 steps/s per
+    worker: the slowest of seven demo evaluations ran 21 per worker, the fastest 45), plus EVAL_MARGIN_S."""
     from baku.suites import get_suite
 
     suite = get_suite("metaworld")
     steps = episodes * sum(suite.task(t).horizon for t in tasks)
-    rate = EVAL_RATE_OF_COLLECT * collect_steps_per_s if collect_steps_per_s > 0 else 20.0 * workers
+    ratio = EVAL_RATE_OF_COLLECT.get(render, min(EVAL_RATE_OF_COLLECT.values()))
+    rate = ratio * collect_steps_per_s if collect_steps_per_s > 0 else 20.0 * workers
     return steps / max(rate, 10.0) + EVAL_MARGIN_S
 
 
@@ -181,7 +189,7 @@ def plan_training(dc: DemoConfig, out: Path, elapsed_s: float, tasks: list[str],
         plan = json.loads(path.read_text())
         if plan.get("minutes") == dc.minutes:
             return plan
-    reserve = eval_reserve_s(tasks, dc.episodes, dc.workers, collect_rate)
+    reserve = eval_reserve_s(tasks, dc.episodes, dc.workers, collect_rate, dc.render)
     train_s = dc.minutes * 60 - elapsed_s - reserve if dc.minutes else 0.0
     if dc.minutes and train_s < 60:
         raise BudgetError(f"--minutes {dc.minutes:g} leaves {train_s:.0f} s for training after collection "
