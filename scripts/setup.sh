@@ -11,8 +11,9 @@ mkdir -p .cache/mesa  # Mesa's shader cache (the Makefile points MESA_SHADER_CAC
 
 need_apt=()
 # gcc: baku.kernels compiles its fused CPU kernels on first use (PyTorch layers without it).
+# g++: meshoptimizer (the lowpoly render setting, metaworld extra) is a C++ source package on PyPI.
 # libgl1 libglib2.0-0: opencv-python (a dependency of the LIBERO simulator) loads libGL.so.1 and GLib.
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 ffmpeg gcc libc6-dev libgl1 libglib2.0-0; do
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 ffmpeg gcc g++ libc6-dev libgl1 libglib2.0-0; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then
