@@ -65,7 +65,7 @@ def test_demo_plans_training_from_the_budget(tmp_path):
 
     tasks = ["reach-v3", "push-v3"]
     reserve = eval_reserve_s(tasks, 10, 2, collect_steps_per_s=100.0)
-    dc = DemoConfig(out=str(tmp_path), minutes=20.0, episodes=10, workers=2)
+    dc = DemoConfig(out=str(tmp_path), minutes=20.0, episodes=10, workers=2, render="fast")
     plan = plan_training(dc, tmp_path, elapsed_s=120.0, tasks=tasks, collect_rate=100.0)
     assert plan["time_limit_min"] == pytest.approx((20 * 60 - 120 - reserve) / 60, abs=0.01)
     # A re-run keeps the first plan (collection is then instant, so re-planning would train longer).
