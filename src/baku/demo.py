@@ -49,8 +49,9 @@ class DemoConfig:
     image_size: int = 84
     render: str = "lowpoly"
     """Render setting of collection and hence of evaluation (``baku.suites.render``). ``lowpoly`` (fast, with the
-    meshes drawn at a tenth of their triangles) collected 2.4x and evaluated 1.6x faster than ``fast`` on an AMD
-    EPYC Zen 1, leaving training 27% more of the budget, at the same success (docs/metaworld.md)."""
+    meshes drawn at a tenth of their triangles): on an AMD EPYC Zen 1 collection took 71-74 s against 168-218 and
+    evaluation 171-177 s against 277-316, so training got 19-21 of the 25 minutes against 14-17, at the same
+    success (docs/metaworld.md)."""
     workers: int = min(2, os.cpu_count() or 1)
     videos: int = 2
     starts: str = "random"
