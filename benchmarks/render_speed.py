@@ -50,7 +50,7 @@ def main() -> int:
         envs = {s: suite.make_env(task, image_size=args.image_size, render=s) for s in settings}
         ref = suite.make_env(task, image_size=args.image_size, render="fast", images=False)
         ref_renderer = CameraRenderer(ref._env.model, args.image_size)
-        faces.setdefault(task, {s: int(e._env.model.mesh_facenum.sum()) for s, e in envs.items()})
+        faces[task] = {s: int(e._env.model.mesh_facenum.sum()) for s, e in envs.items()}
         seed = {s: 0 for s in settings}
         for e in envs.values():
             e.reset(0)

@@ -169,8 +169,7 @@ def eval_reserve_s(tasks: list[str], episodes: int, workers: int, collect_steps_
 
     suite = get_suite("metaworld")
     steps = episodes * sum(suite.task(t).horizon for t in tasks)
-    ratio = EVAL_RATE_OF_COLLECT.get(render, min(EVAL_RATE_OF_COLLECT.values()))
-    rate = ratio * collect_steps_per_s if collect_steps_per_s > 0 else 20.0 * workers
+    rate = EVAL_RATE_OF_COLLECT[render] * collect_steps_per_s if collect_steps_per_s > 0 else 20.0 * workers
     return steps / max(rate, 10.0) + EVAL_MARGIN_S
 
 

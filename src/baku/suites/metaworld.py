@@ -131,7 +131,8 @@ class MetaWorldEnv(SuiteEnv):
         self._variations = benchmark_variations(task.name) if starts == "benchmark" else None
         self.variation: int | None = None
         """The benchmark variation of the current episode (None under ``random`` starts)."""
-        apply_render_setting(env.model, render)
+        if images:  # a state-only env never renders: lowpoly's mesh simplification would be wasted
+            apply_render_setting(env.model, render)
         self.camera = camera or task.camera
         # One image key for every task, whatever physical camera renders it: a multi-task
         # dataset needs the same keys in every episode (the camera is in the metadata).
