@@ -100,6 +100,66 @@ def test_image_orientation_matches_camera_geometry(task):
         env.close()
 
 
+@pytest.mark.parametrize("task", ["reach", "push", "pick-place"])
+def test_first_frame_shows_the_episodes_goal(task):
+    """Meta-World moves the goal marker after its reset's last mj_forward: unless the env refreshes
+    positions, the first frame draws the goal where an earlier draw put it. Paint everything black
+    but the goal (made larger), and find it in every first frame where the goal is, for several seeds."""
+    pytest.importorskip("metaworld")
+    import mujoco
+
+    from baku.suites import get_suite
+
+    size = 84
+    env = get_suite("metaworld").make_env(task, image_size=size)
+    try:
+        m, d = env._env.model, env._env.data
+        goal = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "goal")
+        m.geom_matid[:] = -1
+        m.geom_rgba[:] = [0, 0, 0, 1]
+        m.site_rgba[:, 3] = 0
+        m.site_rgba[goal] = [1, 0, 1, 1]
+        m.site_size[goal, 0] = 0.04
+        cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, env.camera)
+        found = []
+        for seed in (3, 4, 5):
+            img = env.reset(seed)["images"]["pixels"].astype(int)
+            target = np.asarray(env._env._target_pos, dtype=float)
+            mask = (img[..., 0] > img[..., 1] + 40) & (img[..., 2] > img[..., 1] + 40)
+            if mask.sum() < 3:  # hidden behind the (black) arm at this seed
+                continue
+            rows, cols = np.nonzero(mask)
+            r, c = _project(m, d, cam, target, size)
+            assert abs(rows.mean() - (size - r)) < 3 and abs(cols.mean() - (size - c)) < 3, (
+                seed, rows.mean(), cols.mean(), size - r, size - c)
+            found.append(seed)
+        assert len(found) >= 2, "the goal was hidden in most first frames"
+    finally:
+        env.close()
+
+
+def test_reset_refresh_leaves_the_physics_unchanged():
+    """The refresh recomputes positions only: an expert episode after ``reset`` is bit-identical to
+    one after Meta-World's own reset (mj_forward instead moved it by millimetres)."""
+    pytest.importorskip("metaworld")
+    from baku.suites import get_suite
+
+    suite = get_suite("metaworld")
+    ours, raw = suite.make_env("door-open", images=False), suite.make_env("door-open", images=False)
+    try:
+        ours.reset(7)
+        raw._env.seed(7)
+        raw._obs, _ = raw._env.reset()
+        for _ in range(120):
+            a = ours.expert_action()
+            assert np.array_equal(a, raw.expert_action())
+            ours.step(a), raw.step(a)
+        assert np.array_equal(ours._env.data.qpos, raw._env.data.qpos)
+        assert np.array_equal(ours._env.data.qvel, raw._env.data.qvel)
+    finally:
+        ours.close(), raw.close()
+
+
 def _cli(args: list[str], env: dict | None = None) -> subprocess.CompletedProcess:
     import os
 

@@ -137,7 +137,7 @@ class MetaWorldEnv(SuiteEnv):
         # One image key for every task, whatever physical camera renders it: a multi-task
         # dataset needs the same keys in every episode (the camera is in the metadata).
         self.cameras = [VIEW] if images else []
-        mujoco = import_mujoco()
+        mujoco = self._mujoco = import_mujoco()
         if mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, self.camera) < 0:
             names = [env.model.camera(i).name for i in range(env.model.ncam)]
             raise SuiteError(f"Meta-World task {task.name}: camera {self.camera!r} does not exist; cameras: "
@@ -161,6 +161,13 @@ class MetaWorldEnv(SuiteEnv):
             self.variation = variation_of(self.task.name, seed)
             self._env._last_rand_vec = self._variations[self.variation].copy()
         self._obs, _ = self._env.reset()
+        # Meta-World moves the goal marker (model.site_pos) after its reset's last mj_forward, so
+        # data.site_xpos, which the renderer draws, keeps a stale position until the first step:
+        # without this the first frame of every episode showed the goal somewhere else (the class of
+        # Farama-Foundation/Metaworld#467). Positions only: mj_forward also rewrites solver state and
+        # moved expert trajectories by up to 2 mm within 150 steps; these two leave them bit-identical.
+        self._mujoco.mj_kinematics(self._env.model, self._env.data)
+        self._mujoco.mj_camlight(self._env.model, self._env.data)
         self.t = 0
         return self._observe()
 
