@@ -85,3 +85,26 @@ def test_demo_plans_training_from_the_budget(tmp_path):
     assert low["eval_reserve_s"] == pytest.approx(steps / 25.0 + 45.0, abs=0.1)
     with pytest.raises(BudgetError, match="--minutes 2 leaves"):
         plan_training(DemoConfig(minutes=2.0), tmp_path / "other", 100.0, tasks, 100.0)
+
+
+def test_progress_under_a_limit_shows_time_left_not_the_step_total(toy_dataset, tmp_path, simulated_clock, capsys):
+    """With a time limit the run ends long before train.steps: the bar must not print that total (with its
+    ETA of hours) but the steps done and the minutes left, the clock's limit being the nearer end here."""
+    cfg = apply_overrides(preset("tiny"), [f"data.path={toy_dataset}", f"train.out_dir={tmp_path}",
+                                           "train.run_name=p", "train.steps=99999", "train.log_every=10",
+                                           "train.progress=true", "train.time_limit_min=0.5"])
+    loop.train(cfg)
+    err = capsys.readouterr().err
+    assert "99999" not in err
+    lefts = [float(x.split("min")[0]) for x in err.split("left=")[1:]]
+    assert lefts and all(0.0 <= x <= 0.5 for x in lefts), lefts
+    assert lefts[-1] < lefts[0]  # counts down with the simulated clock
+
+
+def test_progress_without_a_limit_counts_to_the_step_total(toy_dataset, tmp_path, simulated_clock, capsys):
+    cfg = apply_overrides(preset("tiny"), [f"data.path={toy_dataset}", f"train.out_dir={tmp_path}",
+                                           "train.run_name=q", "train.steps=30", "train.log_every=10",
+                                           "train.progress=true"])
+    loop.train(cfg)
+    err = capsys.readouterr().err
+    assert "/30" in err and "left=" not in err

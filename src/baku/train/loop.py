@@ -197,9 +197,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     clock0, t_clock = (logger.last("train_s", 0.0) if resuming else 0.0), _clock()
     bar = None
     if rank == 0 and t.progress and stop > start:
-        from tqdm import tqdm
-
-        bar = tqdm(total=stop, initial=start, desc="train", unit="step", dynamic_ncols=True, mininterval=1.0)
+        bar = _progress_bar(start, stop, t.time_limit_min)
     bg = _background_eval(cfg, run_dir, built.store.info.get("suite", "")) if rank == 0 else None
     model.train()
     acc = {"loss": 0.0, "n": 0, "wait": 0.0, "t0": time.perf_counter(), "gn": 0.0}
@@ -260,7 +258,11 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
                 if bg is not None and (ev := bg.poll()) is not None:
                     _log_eval(logger, ev)
                 if bar is not None:
-                    bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{row['samples_per_s']:.0f}")
+                    post = {"loss": f"{row['loss']:.4f}", "sps": f"{row['samples_per_s']:.0f}"}
+                    if t.time_limit_min > 0:  # whichever ends the run first: the clock or train.steps
+                        left = min(t.time_limit_min * 60.0 - row["train_s"], (stop - done) * dt / acc["n"])
+                        post["left"] = f"{max(left, 0.0) / 60:.1f}min"
+                    bar.set_postfix(post)
                 acc.update(loss=0.0, n=0, gn=0.0, wait=stream.wait_s, t0=time.perf_counter())
             eval_due = bg is not None and done % t.eval_every == 0
             if (done % t.save_every == 0 or eval_due) and done != stop:
@@ -297,6 +299,17 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
 
 _clock = time.perf_counter
 """The training clock (``train_s``, train.time_limit_min); tests replace it with a simulated one."""
+
+
+def _progress_bar(start: int, stop: int, time_limit_min: float):
+    """tqdm over steps. Under a time limit the run usually ends long before ``train.steps`` (``baku demo``
+    sets 100,000), so a bar to that total, with its ETA of hours, would mislead: it shows the steps, their
+    rate and a ``left=`` estimate (the clock's limit or the steps, whichever comes first) instead."""
+    from tqdm import tqdm
+
+    fmt = "{desc}: {n_fmt} steps [{elapsed}, {rate_fmt}{postfix}]" if time_limit_min > 0 else None
+    return tqdm(total=stop, initial=start, desc="train", unit="step", dynamic_ncols=True, mininterval=1.0,
+                bar_format=fmt)
 
 
 def _time_limit(minutes: float, clock0: float, t_clock: float, world: int, device):
