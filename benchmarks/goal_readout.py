@@ -34,6 +34,9 @@ from machine import load_info, machine_info, quiet_label, write_result  # noqa: 
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 
+TEST_SEED0 = 1_000_000  # --episodes: test goals from seeds no training episode has
+
+
 def parse_variant(v: str) -> tuple[str, int, bool]:
     msaa = v.endswith("+msaa")
     base = v[: -len("+msaa")] if msaa else v
@@ -41,8 +44,9 @@ def parse_variant(v: str) -> tuple[str, int, bool]:
     return setting, int(size or 84), msaa
 
 
-def render_frames(suite, task: str, variant: str, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """uint8[n, S, S, 3] first frames and float32[n, 3] goals (m) for seeds 0..n-1."""
+def render_frames(suite, task: str, variant: str, seeds, per_episode: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """uint8[n, S, S, 3] frames and float32[n, 3] goals (m): per seed, the first frame and the frames of the
+    scripted expert's next ``per_episode - 1`` steps (the goal stays, the arm and objects move)."""
     from baku.suites.render import CameraRenderer
 
     setting, size, msaa = parse_variant(variant)
@@ -52,21 +56,25 @@ def render_frames(suite, task: str, variant: str, n: int) -> tuple[np.ndarray, n
         env._env.model.vis.quality.offsamples = 4
         env._renderer = CameraRenderer(env._env.model, size)
     frames, goals = [], []
-    for seed in range(n):
+    for seed in seeds:
         obs = env.reset(seed)
-        frames.append(obs["images"]["pixels"])
-        goals.append(np.asarray(env._env._target_pos, dtype=np.float32).copy())
+        goal = np.asarray(env._env._target_pos, dtype=np.float32).copy()
+        for k in range(per_episode):
+            if k:
+                obs = env.step(env.expert_action())[0]
+            frames.append(obs["images"]["pixels"])
+            goals.append(goal)
     env.close()
     return np.stack(frames), np.stack(goals)
 
 
-def train_probe(frames: np.ndarray, goals: np.ndarray, steps: int, width: int, seed: int) -> dict:
+def train_probe(frames: np.ndarray, goals: np.ndarray, n_train: int, steps: int, width: int, seed: int) -> dict:
+    """Trains on the first ``n_train`` frames, tests on the rest."""
     import torch
     from torch import nn
 
     from baku.models.resnet_film import FiLMResNet
 
-    n_train = int(0.8 * len(frames))
     x = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()  # uint8 [N, 3, S, S]
     mu, sd = goals[:n_train].mean(0), goals[:n_train].std(0) + 1e-6
     y = torch.from_numpy((goals - mu) / sd)
@@ -101,7 +109,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", default="reach-v3,push-v3")
     ap.add_argument("--variants", default="lowpoly@84,lowpoly@84+msaa,lowpoly@128")
-    ap.add_argument("--frames", type=int, default=3000)
+    ap.add_argument("--frames", type=int, default=3000, help="first frames of seeds 0..N-1, 80%% to train")
+    ap.add_argument("--episodes", type=int, default=0,
+                    help="instead: train on N episodes (N goals) of --frames-per-episode expert frames each, and "
+                         "test on the first frames of --test-frames other seeds")
+    ap.add_argument("--frames-per-episode", type=int, default=50)
+    ap.add_argument("--test-frames", type=int, default=600)
     ap.add_argument("--steps", type=int, default=800)
     ap.add_argument("--width", type=int, default=32, help="encoder width (make demo's in fp32: 32)")
     ap.add_argument("--threads", type=int, default=2)
@@ -120,10 +133,16 @@ def main() -> int:
     for task in [t for t in args.tasks.split(",") if t]:
         results[task] = {}
         for v in variants:
-            frames, goals = render_frames(suite, task, v, args.frames)
-            n_train = int(0.8 * len(goals))
+            if args.episodes:  # as demonstrations give it: few goals, many frames each; tested on new goals
+                train_f, train_g = render_frames(suite, task, v, range(args.episodes), args.frames_per_episode)
+                test_f, test_g = render_frames(suite, task, v, range(TEST_SEED0, TEST_SEED0 + args.test_frames))
+                frames, goals, n_train = np.concatenate([train_f, test_f]), np.concatenate([train_g, test_g]), len(train_f)
+            else:
+                frames, goals = render_frames(suite, task, v, range(args.frames))
+                n_train = int(0.8 * len(goals))
             spread = 100 * goals[n_train:].std(0)
-            r = train_probe(frames, goals, args.steps, args.width, args.seed)
+            r = train_probe(frames, goals, n_train, args.steps, args.width, args.seed)
+            r["train_frames"], r["train_goals"] = n_train, args.episodes or n_train
             r["goal_std_cm"] = [round(float(e), 2) for e in spread]
             results[task][v] = r
             print(f"{task:22s} {v:20s} rmse x/y/z {r['rmse_cm']} cm (goal spread {r['goal_std_cm']}), "
@@ -131,11 +150,12 @@ def main() -> int:
                   f"train {r['train_s']} s", flush=True)
     after = load_info()
     print()
-    print("| task | variant | held-out error x / y / z (cm) | goal spread x / y / z (cm) | median (cm) | < 2 cm | < 5 cm |")
-    print("|---|---|---|---|---|---|---|")
+    print("| task | variant | training goals / frames | held-out error x / y / z (cm) | goal spread x / y / z (cm) "
+          "| median (cm) | < 2 cm | < 5 cm |")
+    print("|---|---|---|---|---|---|---|---|")
     for task, rows in results.items():
         for v, r in rows.items():
-            print(f"| {task} | {v} | {' / '.join(map(str, r['rmse_cm']))} | {' / '.join(map(str, r['goal_std_cm']))} "
+            print(f"| {task} | {v} | {r['train_goals']} / {r['train_frames']} | {' / '.join(map(str, r['rmse_cm']))} | {' / '.join(map(str, r['goal_std_cm']))} "
                   f"| {r['dist_p50_cm']} | {r['within_2cm']:.2f} | {r['within_5cm']:.2f} |")
     write_result(args.out, {"command": " ".join(sys.argv), "args": vars(args), "machine": machine_info(),
                             "load": quiet_label(before, after, own_threads=args.threads), "results": results})
