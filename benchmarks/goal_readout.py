@@ -11,6 +11,9 @@ For each task, ``--frames`` resets at seeds 0..N-1 (random starts, the arm at it
 the start of every episode) are rendered under each variant; the goal's xyz (``_target_pos``) is
 the label. A FiLM-free ``FiLMResNet`` (the demo's width, spatial softmax, 512 -> 3) is trained from
 the same initialization on the same frames for each variant (first 80%), and evaluated on the rest.
+With ``--episodes N`` the training set is instead what N demonstrations show (N goals,
+``--frames-per-episode`` scripted-expert frames each, the arm and objects moving), and the test set
+the first frames of ``--test-frames`` new goals.
 Variants: ``SETTING@SIZE`` with an optional ``+msaa`` (the setting, then MuJoCo's 4x multisampling
 switched back on before the first render). Reports per variant the held-out error per axis (cm),
 the share of frames with the goal placed within 2 and 5 cm (reach's success radius is 5 cm), and the
