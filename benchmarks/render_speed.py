@@ -36,7 +36,7 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/render_speed.json")
     args = ap.parse_args()
     from baku.suites.metaworld import MetaWorldSuite
-    from baku.suites.render import CameraRenderer
+    from baku.suites.render import CameraRenderer, apply_render_setting
 
     suite = MetaWorldSuite()
     sets = suite.task_sets()
@@ -48,7 +48,9 @@ def main() -> int:
     t0 = time.perf_counter()
     for task in tasks:
         envs = {s: suite.make_env(task, image_size=args.image_size, render=s) for s in settings}
+        # a state-only env leaves its model's visuals alone (it never renders): set fast's on it before the renderer
         ref = suite.make_env(task, image_size=args.image_size, render="fast", images=False)
+        apply_render_setting(ref._env.model, "fast")
         ref_renderer = CameraRenderer(ref._env.model, args.image_size)
         faces[task] = {s: int(e._env.model.mesh_facenum.sum()) for s, e in envs.items()}
         seed = {s: 0 for s in settings}
@@ -66,9 +68,11 @@ def main() -> int:
                 obs, _, _ = e.step(a)
                 task_ms[s].append((time.perf_counter() - t) * 1e3)
                 if i % 20 == 0:  # the same physics state drawn by fast: what the setting changes in the image
-                    ref._env.set_state(e._env.data.qpos.copy(), e._env.data.qvel.copy())
+                    # model positions first: set_state's mj_forward then computes the drawn positions from them
                     ref._env.model.body_pos[:] = e._env.model.body_pos
                     ref._env.model.site_pos[:] = e._env.model.site_pos
+                    ref._env.data.mocap_pos[:], ref._env.data.mocap_quat[:] = e._env.data.mocap_pos, e._env.data.mocap_quat
+                    ref._env.set_state(e._env.data.qpos.copy(), e._env.data.qvel.copy())
                     img = ref_renderer.render(ref._env.data, e.camera).astype(int)
                     diffs[s].append(float(np.abs(img - obs["images"]["pixels"].astype(int)).mean()))
         for s, e in envs.items():

@@ -64,7 +64,7 @@ def test_demo_plans_training_from_the_budget(tmp_path):
     from baku.demo import BudgetError, DemoConfig, eval_reserve_s, plan_training
 
     tasks = ["reach-v3", "push-v3"]
-    reserve = eval_reserve_s(tasks, 10, 2, collect_steps_per_s=100.0)
+    reserve = eval_reserve_s(tasks, 10, 2, collect_steps_per_s=100.0, render="fast")
     dc = DemoConfig(out=str(tmp_path), minutes=20.0, episodes=10, workers=2, render="fast")
     plan = plan_training(dc, tmp_path, elapsed_s=120.0, tasks=tasks, collect_rate=100.0)
     assert plan["time_limit_min"] == pytest.approx((20 * 60 - 120 - reserve) / 60, abs=0.01)
@@ -76,7 +76,7 @@ def test_demo_plans_training_from_the_budget(tmp_path):
     steps = 10 * sum(get_suite("metaworld").task(t).horizon for t in tasks)
     assert reserve == pytest.approx(steps / 45.0 + 45.0)
     # No measured collection rate (a reused dataset that recorded none): 20 steps/s per worker.
-    assert eval_reserve_s(tasks, 10, 2, collect_steps_per_s=0.0) == pytest.approx(steps / 40.0 + 45.0)
+    assert eval_reserve_s(tasks, 10, 2, collect_steps_per_s=0.0, render="fast") == pytest.approx(steps / 40.0 + 45.0)
     # lowpoly collects faster than it evaluates: a quarter of its collection rate
     assert eval_reserve_s(tasks, 10, 2, 100.0, render="lowpoly") == pytest.approx(steps / 25.0 + 45.0)
     (tmp_path / "low").mkdir()

@@ -161,7 +161,7 @@ at that rate."""
 
 
 def eval_reserve_s(tasks: list[str], episodes: int, workers: int, collect_steps_per_s: float,
-                   render: str = "fast") -> float:
+                   render: str) -> float:
     """Seconds to keep for the final evaluation: every episode to its full horizon at EVAL_RATE_OF_COLLECT
     (of the render setting) times the env steps/s collection measured (without a measured rate, 20 steps/s per
     worker: the slowest of seven demo evaluations ran 21 per worker, the fastest 45), plus EVAL_MARGIN_S."""
