@@ -3,7 +3,8 @@
     flock /tmp/baku-heavy.lock env OMP_NUM_THREADS=2 .venv/bin/python benchmarks/step_profile.py
     ... env ONEDNN_MAX_CPU_ISA=AVX512_CORE ... --out benchmarks/results/step_profile_avx512core.json  # no-bf16 CPU
 
-For each config (Meta-World: 1 camera 84x84; LIBERO: 2 cameras 128x128 + proprio; batch 64, the
+For each config (Meta-World: 1 camera 84x84; ``metaworld-w32``: the same at ``baku demo``'s fp32 encoder
+width 32; LIBERO: 2 cameras 128x128 + proprio; batch 64, the
 synthetic store of ``train_throughput.py`` read through the trainer's loader) it builds the variant
 that ``train.precision=auto`` picks on this machine (bf16 + fused kernels with native bf16, fp32 +
 fused kernels without), times ``--steps`` steps unprofiled, then the same number under

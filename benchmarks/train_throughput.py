@@ -58,6 +58,9 @@ from machine import load_info, machine_info, quiet_label, write_result  # noqa: 
 CONFIGS = {
     "metaworld": dict(preset="metaworld", cams=1, size=84, proprio=0, action=4),
     "libero": dict(preset="libero", cams=2, size=128, proprio=9, action=7),
+    # baku demo's model where training runs in fp32 (baku.demo.FP32_ENCODER_WIDTH): half the encoder width
+    "metaworld-w32": dict(preset="metaworld", cams=1, size=84, proprio=0, action=4,
+                          overrides=["model.encoder_width=32"]),
 }
 AUTHORS = "authors' step (fp32)"
 AUTHORS_CAMS = ["pixels", "pixels_egocentric"]  # their pixel keys, in order
@@ -132,7 +135,7 @@ def setup(data: Path, c: dict, precision: str, channels_last: bool, fused: bool)
     base = preset(c["preset"])
     if hasattr(base.data, "val_fraction"):  # every demonstration trains (no hold-out to read)
         over.append("data.val_fraction=0")
-    cfg = apply_overrides(base, over)
+    cfg = apply_overrides(base, over + list(c.get("overrides", [])))
     torch.manual_seed(0)
     built = build(cfg, embed_text=False)
     model = built.model
