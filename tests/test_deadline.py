@@ -40,9 +40,10 @@ def test_steps_twice_as_slow_stop_the_run_early_by_the_reserve():
     # 1 s a step for 5 minutes (the baseline is measured over the first 2), then 2 s a step.
     steps, t, dl = _run(10, 200, lambda i: 1.0 if i < 300 else 2.0)
     assert dl.baseline == pytest.approx(1.0)
-    assert dl.slowdown() == pytest.approx(2.0)
-    # 600 s planned, minus the reserve's growth: 200 * (2 - 1)
-    assert 400.0 <= t <= 402.0, t
+    assert dl.slowdown() == pytest.approx(2.0, abs=0.1)  # the window still held a few fast steps at the stop
+    # 600 s planned, minus the reserve's growth: 200 * (2 - 1) = 400 s, reached once the recent window
+    # (RECENT_S = 120 s from t = 300) holds slow steps only.
+    assert 400.0 <= t <= 300 + D.RECENT_S + 2, t
     # Without a reserve the same slowdown trains to the planned limit.
     assert _run(10, 0, lambda i: 1.0 if i < 300 else 2.0)[1] == pytest.approx(600.0, abs=2.0)
 
@@ -87,7 +88,7 @@ def _cfg(data, out, extra):
 def test_training_stops_early_when_its_steps_slow_down(toy_dataset, tmp_path, slowing_clock, capsys):
     # 10 min planned; 150 s kept for after training. The clock's readings (one per step, one per log row of
     # 10 steps) run at 5.5 s a step, then 11: the slowdown is 2, so the run stops at ~600 - 150 = 450 s, or a
-    # few steps later (the recent rate, over 60 s of these coarse steps, takes a while to reach 2).
+    # few steps later (the recent rate, over 120 s of these coarse steps, takes a while to reach 2).
     run = loop.train(_cfg(toy_dataset, tmp_path, ["train.time_limit_min=10", "train.time_reserve_s=150"]))
     rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     last = rows[-1]

@@ -25,8 +25,10 @@ WARMUP_STEPS = 10
 """Steps not measured at the start of an invocation (first-call allocations, kernel builds)."""
 BASELINE_S = 120.0
 """Clock seconds over which the baseline rate is measured."""
-RECENT_S = 60.0
-"""Clock seconds of the sliding window for the recent rate."""
+RECENT_S = 120.0
+"""Clock seconds of the sliding window for the recent rate. On a shared host the rate of one minute swings
+widely (a Zen 1 demo's 100-step rows: 61-108 samples/s with nothing else running), and the evaluation the
+reserve is for takes minutes, so two minutes' average predicts it better than one."""
 MAX_SLOWDOWN = 4.0
 """Upper bound of the slowdown factor (a machine that stalls entirely stops training at once otherwise)."""
 
