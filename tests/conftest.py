@@ -16,14 +16,6 @@ torch.set_num_threads(1)
 TINY = ["train.progress=false", "train.log_every=10"]
 
 
-def tiny_cfg(data, out, extra, steps: int = 200):
-    """The tiny preset on ``data``, run ``r`` under ``out``, quiet, logging every 10 steps, plus ``extra``."""
-    from baku.config import apply_overrides, preset
-
-    return apply_overrides(preset("tiny"), [f"data.path={data}", f"train.out_dir={out}", "train.run_name=r",
-                                            f"train.steps={steps}", *TINY, *extra])
-
-
 @pytest.fixture(scope="session")
 def toy_dataset(tmp_path_factory):
     from baku.data.synthetic import make_toy_dataset

@@ -15,7 +15,7 @@ from baku.config import ConfigError, apply_overrides, preset
 from baku.train import loop
 from baku.train.checkpoint import trained_steps
 
-from conftest import tiny_cfg
+from conftest import TINY
 
 
 @pytest.fixture
@@ -31,7 +31,8 @@ def simulated_clock(monkeypatch):
 
 
 def _cfg(data, out, extra):
-    return tiny_cfg(data, out, extra)
+    return apply_overrides(preset("tiny"), [f"data.path={data}", f"train.out_dir={out}", "train.run_name=r",
+                                            "train.steps=200", *TINY, *extra])
 
 
 def test_limit_stops_and_saves_at_the_step_reached(toy_dataset, tmp_path, simulated_clock):

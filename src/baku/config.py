@@ -198,11 +198,6 @@ class TrainConfig:
     resumes) even if train.steps is not reached, saving a checkpoint at the step reached; 0 = off.
     ``baku demo`` sets it from its whole-command budget (--minutes). A cosine schedule still decays over
     train.steps."""
-    time_reserve_s: float = 0.0
-    """Seconds of the same budget kept for work after training (``baku demo``: its final evaluation, planned at
-    the speed the machine had before training). With train.time_limit_min, when the steps become slower than
-    in the run's first minutes, this reserve is scaled by the slowdown and training stops that much earlier,
-    so that the work after it still fits (baku.train.deadline); 0 = off."""
     batch_size: int = 64
     """Global batch size (split evenly across DDP ranks)."""
     lr: float = 1e-4
@@ -468,7 +463,6 @@ def validate(cfg: Config) -> None:
                                                                 "(with data.val_episodes, set data.val_fraction=0)"),
         (cfg.train.steps >= 1, "train.steps must be >= 1"),
         (cfg.train.time_limit_min >= 0, f"train.time_limit_min={cfg.train.time_limit_min} must be >= 0 (0 = off)"),
-        (cfg.train.time_reserve_s >= 0, f"train.time_reserve_s={cfg.train.time_reserve_s} must be >= 0 (0 = off)"),
         (cfg.train.batch_size >= 1, "train.batch_size must be >= 1"),
         (cfg.train.lr > 0, "train.lr must be > 0"),
         (0 <= cfg.train.ema < 1, "train.ema must be in [0, 1)"),

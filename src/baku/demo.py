@@ -131,7 +131,7 @@ def encoder_width(dc: DemoConfig, cfg, precision: tuple[str, str] | None = None)
 
 
 def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 0.0,
-                 precision: tuple[str, str] | None = None, reserve_s: float = 0.0):
+                 precision: tuple[str, str] | None = None):
     """The training config of the demo and why its image encoder has the width it has."""
     from baku.config import apply_overrides, preset
 
@@ -141,8 +141,7 @@ def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 
                  f"train.out_dir={out}", "train.run_name=train",
                  f"train.save_every={max(500, steps // 4) if not time_limit_min else 1000}",
                  f"train.log_every={max(10, min(100, steps // 60))}", f"model.image_size={dc.image_size}",
-                 f"train.time_limit_min={time_limit_min:.2f}", f"train.time_reserve_s={reserve_s:.0f}",
-                 f"train.progress={str(dc.progress).lower()}",
+                 f"train.time_limit_min={time_limit_min:.2f}", f"train.progress={str(dc.progress).lower()}",
                  *dc.overrides]
     cfg = apply_overrides(cfg, overrides)
     width, why = encoder_width(dc, cfg, precision)
@@ -229,9 +228,7 @@ def run_demo(dc: DemoConfig) -> dict:
         print(f"== budget {dc.minutes:g} min: collection took {plan['collect_and_setup_s']:.0f} s, "
               f"{plan['eval_reserve_s']:.0f} s kept for evaluation; training gets {plan['time_limit_min']:.1f} min",
               flush=True)
-    # The evaluation reserve scales with the training steps' slowdown, if the machine slows down (train.time_reserve_s).
-    cfg, width_why = train_config(dc, data, out, plan["time_limit_min"],
-                                  reserve_s=plan["eval_reserve_s"] if plan["time_limit_min"] else 0.0)
+    cfg, width_why = train_config(dc, data, out, plan["time_limit_min"])
     print(f"== image encoder width {cfg.model.encoder_width}: {width_why}", flush=True)
     done = trained_steps(run_dir)
     if done >= cfg.train.steps:
@@ -267,7 +264,6 @@ def run_demo(dc: DemoConfig) -> dict:
                "machine": f"{cpu_info().describe()}; {os.cpu_count()} CPUs",
                "torch_threads": cfg.train.threads or os.cpu_count(),
                "encoder_width": {"width": cfg.model.encoder_width, "why": width_why},
-               "deadline": _deadline_record(run_dir / "log.jsonl"),
                # this invocation's steps over its training time: a resumed run's earlier steps are not in it
                "train_samples_per_s": (round((steps - done) * dc.batch_size / timings["train"], 1)
                                        if timings.get("train") else None)}
@@ -307,26 +303,6 @@ def _setting_lines(cfg: dict, results: dict) -> tuple[str, str, str]:
     return title, seen, f"{arch}, {precision} (as the run resolved train.precision){budget}"
 
 
-def _deadline_record(log_jsonl: Path) -> dict | None:
-    """The training clock's end and the slowdown-scaled limit it stopped at (None without train.time_reserve_s)."""
-    from baku.train.logger import last_logged
-
-    limit = last_logged(log_jsonl, "deadline_limit_s", None)
-    if limit is None:
-        return None
-    return {"train_s": last_logged(log_jsonl, "train_s", 0.0), "limit_s": limit,
-            "slowdown": last_logged(log_jsonl, "deadline_slowdown", 1.0)}
-
-
-def _deadline_text(s: dict) -> str:
-    """Why training stopped before its planned limit, if it did (the machine slowed down during training)."""
-    d, limit = s.get("deadline"), (s.get("budget") or {}).get("time_limit_min") or 0
-    if not d or d["slowdown"] <= 1.0 or not limit or d["limit_s"] >= limit * 60 - 1:
-        return ""
-    return (f"; it stopped at {d['train_s'] / 60:.1f} min because its steps had become {d['slowdown']:.2f}x slower "
-            "than in its first minutes, and the evaluation reserve was scaled by as much (train.time_reserve_s)")
-
-
 def _machine_line(s: dict) -> str:
     """The machine the run measured its timings on, and the training speed it got there."""
     rate = s.get("train_samples_per_s")
@@ -362,8 +338,7 @@ def _summary_md(s: dict, results: dict) -> str:
              f"- demonstrations: {s['demos_per_task']} per task from Meta-World's scripted experts "
              f"(the paper: 35 from RL experts), {seen}",
              _starts_line(s),
-             f"- training: {s['train_steps']} steps at batch {s['batch_size']} (the paper: 600k), {arch}"
-             f"{_deadline_text(s)}",
+             f"- training: {s['train_steps']} steps at batch {s['batch_size']} (the paper: 600k), {arch}",
              f"- wall time: {s['wall_s'] / 60:.1f} min (start-up {t.get('start-up', 0):.0f} s, collect "
              f"{t.get('collect demonstrations', 0):.0f} s, train "
              f"{t.get('train', 0):.0f} s, evaluate {t.get('evaluate', 0):.0f} s)",

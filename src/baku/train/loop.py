@@ -28,7 +28,6 @@ from baku.train import checkpoint as ckpt
 from baku.train import init_from, rng
 from baku.train.build import build, fingerprint
 from baku.train.contention import governor_for, loader_worker_pids
-from baku.train.deadline import Deadline
 from baku.train.loader import BatchStream
 from baku.train.logger import RunLogger
 from baku.train.memory import retain_freed_memory
@@ -210,10 +209,8 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
         ckpt.save_checkpoint(run_dir, step, sd, built.meta, opt, raw_sd=model.state_dict() if ema else None,
                              keep=t.keep_checkpoints, device=device)
 
-    deadline = Deadline(t.time_limit_min, t.time_reserve_s, clock0, lambda: _clock(), t_clock,
-                        earlier_limit_s=logger.last("deadline_limit_s", None) if resuming else None)
-    out_of_time = _time_limit(deadline, world, device)
-    if out_of_time(0) and stop > start:
+    out_of_time = _time_limit(t.time_limit_min, clock0, t_clock, world, device)
+    if out_of_time(start) and stop > start:
         print(f"train: the run's training clock already reached train.time_limit_min={t.time_limit_min:g} "
               f"at step {start}; nothing to train", flush=True)
         stop = start
@@ -238,14 +235,10 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
             done = step + 1
             if bar is not None:
                 bar.update(1)
-            if done < stop and out_of_time(done - start):
+            if done < stop and out_of_time(done):
                 if rank == 0:
-                    slow = deadline.slowdown()
-                    why = (f" (steps {slow:.2f}x slower than in this run's first minutes: train.time_reserve_s="
-                           f"{t.time_reserve_s:g} scaled with them, so the limit came {t.time_reserve_s * (slow - 1):.0f} s "
-                           "early)") if slow > 1.0 else ""
                     print(f"\ntrain: train.time_limit_min={t.time_limit_min:g} reached at step {done} of "
-                          f"{t.steps}{why}; saving and stopping", flush=True)
+                          f"{t.steps}; saving and stopping", flush=True)
                 stop = done
             # Validation runs on its own schedule (train.val_every), not only on log steps; its row is logged.
             val_due = built.val_sampler is not None and rank == 0 and (
@@ -259,8 +252,6 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
                 row.update({k: float(v) for k, v in out.items() if k != "loss" and torch.is_tensor(v) and v.numel() == 1})
                 if gov is not None:
                     row.update(gov.metrics())
-                if deadline.enabled and t.time_reserve_s > 0:
-                    row.update({f"deadline_{k}": v for k, v in deadline.describe().items()})
                 if val_due:
                     row["val_loss"] = _validate(model, built.val_sampler, cfg, device, autocast)
                 logger.log(done, row)
@@ -269,7 +260,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
                 if bar is not None:
                     post = {"loss": f"{row['loss']:.4f}", "sps": f"{row['samples_per_s']:.0f}"}
                     if t.time_limit_min > 0:  # whichever ends the run first: the clock or train.steps
-                        left = min(deadline.left_s(row["train_s"]), (stop - done) * dt / acc["n"])
+                        left = min(t.time_limit_min * 60.0 - row["train_s"], (stop - done) * dt / acc["n"])
                         post["left"] = f"{max(left, 0.0) / 60:.1f}min"
                     bar.set_postfix(post)
                 acc.update(loss=0.0, n=0, gn=0.0, wait=stream.wait_s, t0=time.perf_counter())
@@ -321,14 +312,15 @@ def _progress_bar(start: int, stop: int, time_limit_min: float):
                 bar_format=fmt)
 
 
-def _time_limit(deadline: Deadline, world: int, device):
-    """``out_of_time(steps_done) -> bool`` for train.time_limit_min (never true when 0). Under DDP rank 0's
-    clock decides, broadcast every step, so that every rank stops at the same step."""
-    if not deadline.enabled:
-        return lambda steps_done: False
+def _time_limit(minutes: float, clock0: float, t_clock: float, world: int, device):
+    """``out_of_time(step) -> bool`` for train.time_limit_min (never true when 0). Under DDP rank 0's clock
+    decides, broadcast every step, so that every rank stops at the same step."""
+    if minutes <= 0:
+        return lambda step: False
+    limit_s = minutes * 60.0
 
-    def out_of_time(steps_done: int) -> bool:
-        over = deadline.out_of_time(steps_done)
+    def out_of_time(step: int) -> bool:
+        over = clock0 + _clock() - t_clock >= limit_s
         if world > 1:
             flag = torch.tensor([1.0 if over else 0.0], device=device)
             dist.broadcast(flag, src=0)
