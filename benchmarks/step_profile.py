@@ -42,6 +42,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import load_info, machine_info, quiet_label, write_result  # noqa: E402
 from train_throughput import CONFIGS, VARIANTS, default_variant, make_data, setup, step_fn  # noqa: E402
 
+PROFILE_CONFIGS = {
+    **CONFIGS,
+    # baku demo's model where training runs in fp32 (baku.demo.FP32_ENCODER_WIDTH): half the encoder width
+    "metaworld-w32": {**CONFIGS["metaworld"], "overrides": ["model.encoder_width=32"]},
+}
 FUSED = ("_NormAct", "_NormPoolReLU", "_SpatialExpectation", "_GroupNormCL")  # baku's autograd Functions
 CATEGORIES = [  # (category, regex on the op name), first match wins
     ("conv backward", r"convolution_backward|mkldnn_convolution_backward"),
@@ -82,7 +87,7 @@ def categorize(name: str) -> str:
 
 
 def profile_config(name: str, tmp: Path, steps: int) -> dict:
-    c = CONFIGS[name]
+    c = PROFILE_CONFIGS[name]
     variant, why = default_variant()
     data, _, _ = make_data(tmp, c)
     cfg, built, model, opt = setup(data, c, *VARIANTS[variant])
@@ -122,7 +127,7 @@ def profile_config(name: str, tmp: Path, steps: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--configs", nargs="+", default=["metaworld"], choices=list(CONFIGS))
+    ap.add_argument("--configs", nargs="+", default=["metaworld"], choices=list(PROFILE_CONFIGS))
     ap.add_argument("--steps", type=int, default=8, help="steps timed unprofiled, then as many profiled")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default="benchmarks/results/step_profile.json")

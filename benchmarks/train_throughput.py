@@ -58,10 +58,9 @@ from machine import load_info, machine_info, quiet_label, write_result  # noqa: 
 CONFIGS = {
     "metaworld": dict(preset="metaworld", cams=1, size=84, proprio=0, action=4),
     "libero": dict(preset="libero", cams=2, size=128, proprio=9, action=7),
-    # baku demo's model where training runs in fp32 (baku.demo.FP32_ENCODER_WIDTH): half the encoder width
-    "metaworld-w32": dict(preset="metaworld", cams=1, size=84, proprio=0, action=4,
-                          overrides=["model.encoder_width=32"]),
 }
+"""The configs compared with the authors' step (their encoder is the paper's width). A config may add
+``overrides`` (dotted keys) on top of its preset."""
 AUTHORS = "authors' step (fp32)"
 AUTHORS_CAMS = ["pixels", "pixels_egocentric"]  # their pixel keys, in order
 VARIANTS = {  # baku's paths: name: (precision, channels_last, fused kernels)
