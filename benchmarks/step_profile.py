@@ -35,6 +35,7 @@ from pathlib import Path
 import torch
 
 from baku import kernels
+from baku.demo import FP32_ENCODER_WIDTH
 from baku.train.loader import BatchStream
 from baku.train.memory import retain_freed_memory
 
@@ -44,8 +45,8 @@ from train_throughput import CONFIGS, VARIANTS, default_variant, make_data, setu
 
 PROFILE_CONFIGS = {
     **CONFIGS,
-    # baku demo's model where training runs in fp32 (baku.demo.FP32_ENCODER_WIDTH): half the encoder width
-    "metaworld-w32": {**CONFIGS["metaworld"], "overrides": ["model.encoder_width=32"]},
+    # baku demo's model where training runs in fp32: its encoder width, read from the demo so the two agree
+    "metaworld-w32": {**CONFIGS["metaworld"], "overrides": [f"model.encoder_width={FP32_ENCODER_WIDTH}"]},
 }
 FUSED = ("_NormAct", "_NormPoolReLU", "_SpatialExpectation", "_GroupNormCL")  # baku's autograd Functions
 CATEGORIES = [  # (category, regex on the op name), first match wins
