@@ -7,7 +7,7 @@ stay fp32. The actions then differ from the fp32 policy's: the metadata records 
 export's own example observations (``quantized.max_abs_action_diff``, in action units, un-normalized),
 and ``baku export`` prints it. Whether it is faster depends on the CPU (VNNI / AMX int8 instructions)
 and on how much of the step is MatMul: benchmarks/runtime_latency.py times it beside fp32
-(``--onnx-variants "int8:quantize=int8"``), README's latency section has the figures.
+(``--onnx-variants "int8:quantize=int8"``), docs/results.md ("Inference and serving latency") has the figures.
 
 The result is an ordinary export folder (``model.onnx``, ``baku_export.json`` with the new sha256,
 ``example.npz``): every runner (``--runtime onnx``, ``LocalPolicy``) loads it as it loads fp32 ones.
