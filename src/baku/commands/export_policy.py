@@ -33,7 +33,7 @@ def add_arguments(p) -> None:
     p.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
     p.add_argument("--quantize", choices=["int8"], default=None,
                    help="opt-in: store MatMul/Gemm weights in int8 (ONNX Runtime dynamic quantization); actions "
-                        "differ from the fp32 policy's, by the amount printed (see docs/results.md, "Inference and serving latency")")
+                        "differ from the fp32 policy's, by the amount printed (see docs/results.md, 'Inference and serving latency')")
     p.add_argument("--json", action="store_true", help="print the check's result as JSON")
 
 
