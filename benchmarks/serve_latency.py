@@ -91,11 +91,17 @@ def one_setting(url: str, meta: dict, clients: int, jpeg: bool, requests: int, h
     [t.join() for t in threads]
     cat = lambda k: np.concatenate([r[k] for r in results])  # noqa: E731
     rtt, call = percentiles(cat("rtt")), percentiles(cat("call"))  # p99: None below 1,000 samples
+    infer_p99 = percentiles(cat("infer"))["p99_ms"]
+    outside_p99 = percentiles(cat("rtt") - cat("infer"))["p99_ms"]
     wire = len(P.pack({"obs": P.encode_obs(obs, 90 if jpeg else None)}))
     return {"clients": clients, "images": "jpeg" if jpeg else "raw", "request_bytes": wire, "n": rtt["n"],
             "rtt_p50_ms": rtt["median_ms"], "rtt_p95_ms": rtt["p95_ms"], "rtt_p99_ms": rtt["p99_ms"],
             "call_p50_ms": call["median_ms"], "call_p95_ms": call["p95_ms"], "call_p99_ms": call["p99_ms"],
             "infer_p50_ms": float(np.percentile(cat("infer"), 50)),
+            # where a slow request's time went: the server's forward, or the rest (transport, decode, queue)
+            "infer_p95_ms": float(np.percentile(cat("infer"), 95)),
+            "infer_p99_ms": infer_p99,
+            "outside_infer_p99_ms": outside_p99,
             "queue_p50_ms": float(np.percentile(cat("queue"), 50)),
             "client_encode_p50_ms": float(np.percentile(cat("encode"), 50)),
             "missed_deadlines": int(sum(r["missed"] for r in results)),
@@ -155,7 +161,7 @@ def main() -> int:
                             print(f"{name:9s} {rt:5s} {n:3d} clients {r['images']:4s} {r['request_bytes'] / 1024:7.1f}"
                                   f" KiB  n {r['n']:5d}  rtt p50 {r['rtt_p50_ms']:6.1f} p95 {r['rtt_p95_ms']:6.1f} "
                                   f"p99 {p99:>6s} ms | with encoding p50 {r['call_p50_ms']:6.1f} p99 {cp99:>6s}"
-                                  f"  (infer {r['infer_p50_ms']:6.1f}, queue {r['queue_p50_ms']:6.1f}) missed "
+                                  f"  (infer p50 {r['infer_p50_ms']:6.1f} p95 {r['infer_p95_ms']:6.1f}, queue {r['queue_p50_ms']:6.1f}) missed "
                                   f"{r['missed_deadlines']}", flush=True)
     info["load"] = quiet_label(before, load_info(), own_threads=args.threads + 1)  # server + this client process
     print(f"# {info['load']['label']}")
