@@ -30,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import load_info, machine_info, percentiles, quiet_label, write_result  # noqa: E402
+from runtime_latency import SIZES, make_policy, observation, run_episode  # noqa: E402
 
 MODES = ("default", "frozen", "disabled")
 
@@ -48,27 +49,33 @@ class CollectionLog:
         self.started.clear()
 
 
+class _Logged:
+    """A policy whose act() notes the highest generation collected while it ran (-1: none), so that
+    runtime_latency.run_episode's timed loop can be used as it is."""
+
+    def __init__(self, policy, log: CollectionLog):
+        self.policy, self.log, self.gens = policy, log, []
+
+    def reset(self, **kw):
+        self.policy.reset(**kw)
+
+    def act(self, obs):
+        self.log.clear()
+        out = self.policy.act(obs)
+        self.gens.append(max(self.log.started, default=-1))
+        return out
+
+
 def episode(policy, obs: dict, mode: str, block: int, warmup: int, log: CollectionLog) -> tuple[list, list]:
     """One episode in ``mode``: (ms of each timed step, highest generation collected in it or -1)."""
-    import torch
-
     if mode == "frozen":
         gc.freeze()
     elif mode == "disabled":
         gc.disable()
     try:
-        policy.reset(num_envs=1)
-        ms, gens = [], []
-        for i in range(block):
-            log.clear()
-            t = time.perf_counter()
-            with torch.inference_mode():
-                policy.act(obs)
-            dt = (time.perf_counter() - t) * 1e3
-            if i >= warmup:
-                ms.append(dt)
-                gens.append(max(log.started, default=-1))
-        return ms, gens
+        logged = _Logged(policy, log)
+        ms, _ = run_episode(logged, obs, block, warmup)
+        return ms, logged.gens[warmup:]
     finally:
         if mode == "frozen":
             gc.unfreeze()
@@ -90,7 +97,6 @@ def main() -> int:
     import torch
 
     from baku.serve.random_checkpoint import random_checkpoint
-    from runtime_latency import SIZES, make_policy, observation
 
     torch.set_num_threads(args.threads)
     out = Path(args.out or f"benchmarks/results/gc_pauses_{args.runtime}.json")

@@ -91,16 +91,15 @@ def one_setting(url: str, meta: dict, clients: int, jpeg: bool, requests: int, h
     [t.join() for t in threads]
     cat = lambda k: np.concatenate([r[k] for r in results])  # noqa: E731
     rtt, call = percentiles(cat("rtt")), percentiles(cat("call"))  # p99: None below 1,000 samples
-    infer_p99 = percentiles(cat("infer"))["p99_ms"]
+    infer = percentiles(cat("infer"))
     outside_p99 = percentiles(cat("rtt") - cat("infer"))["p99_ms"]
     wire = len(P.pack({"obs": P.encode_obs(obs, 90 if jpeg else None)}))
     return {"clients": clients, "images": "jpeg" if jpeg else "raw", "request_bytes": wire, "n": rtt["n"],
             "rtt_p50_ms": rtt["median_ms"], "rtt_p95_ms": rtt["p95_ms"], "rtt_p99_ms": rtt["p99_ms"],
             "call_p50_ms": call["median_ms"], "call_p95_ms": call["p95_ms"], "call_p99_ms": call["p99_ms"],
-            "infer_p50_ms": float(np.percentile(cat("infer"), 50)),
+            "infer_p50_ms": infer["median_ms"],
             # where a slow request's time went: the server's forward, or the rest (transport, decode, queue)
-            "infer_p95_ms": float(np.percentile(cat("infer"), 95)),
-            "infer_p99_ms": infer_p99,
+            "infer_p95_ms": infer["p95_ms"], "infer_p99_ms": infer["p99_ms"],
             "outside_infer_p99_ms": outside_p99,
             "queue_p50_ms": float(np.percentile(cat("queue"), 50)),
             "client_encode_p50_ms": float(np.percentile(cat("encode"), 50)),
