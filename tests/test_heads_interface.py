@@ -166,3 +166,22 @@ def test_head_sizes_match_the_reference_at_the_libero_config():
         head = HEADS[name](256, 7, 10, cfg)
         n[name] = sum(p.numel() for p in head.parameters() if p.requires_grad)
     assert n == {"mlp": 149_574, "gmm": 378_561, "vqbet": 916_960}
+
+
+def test_mlp_l1_loss_is_the_masked_mean_absolute_error():
+    torch.manual_seed(0)
+    cfg = ModelConfig(head_hidden=32, head_layers=2, mlp_loss="l1")
+    head = HEADS["mlp"](D, A, Q, cfg)
+    feat, target, mask = batch(3)
+    with torch.no_grad():
+        diff = head.predict(feat) - target
+    m = mask.repeat_interleave(A, dim=-1)
+    want_l1 = diff.abs()[m].mean()
+    want_mse = (diff ** 2)[m].mean()
+    out = head.loss(feat, target, mask)
+    assert torch.allclose(out["loss"], want_l1, atol=1e-6) and torch.allclose(out["mse"], want_mse, atol=1e-6)
+    assert not torch.allclose(want_l1, want_mse)
+    # The default head with the same weights trains the squared error.
+    mse_head = HEADS["mlp"](D, A, Q, ModelConfig(head_hidden=32, head_layers=2))
+    mse_head.load_state_dict(head.state_dict())
+    assert torch.allclose(mse_head.loss(feat, target, mask)["loss"], want_mse, atol=1e-6)

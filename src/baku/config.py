@@ -103,6 +103,9 @@ class ModelConfig:
     """Action head (see ``baku.models.heads.HEADS``)."""
     head_hidden: int = 256
     """Hidden width of the action head."""
+    mlp_loss: Literal["mse", "l1"] = "mse"
+    """MLP head's regression loss: squared error (the reference's fixed-sigma Gaussian NLL up to scale)
+    or absolute error (ACT's choice for action chunks)."""
     head_layers: int = 2
     """Hidden Linear-ReLU layers of the action heads (the reference: 2). GMM and BeT follow them with one
     more Linear(head_hidden, head_hidden) without activation, as the reference's shared trunk does."""
