@@ -7,7 +7,9 @@
         --clients 1,16 --out benchmarks/results/serve_latency_runtimes.json   # both runtimes, one run
 
 ``--runtimes``: the server's ``--runtime`` (torch, onnx; several = one server each, run one after the
-other per model, so both appear in one JSON).
+other per model, so both appear in one JSON). ``--solo-threads auto,0,1``: with onnx, one server per value
+(``baku serve --solo-threads``; ``auto`` = its default), all started together and measured in turn at each
+robot count, so the variants are interleaved in one run.
 
 Two policy sizes, the real BAKU architecture with random weights (latency does not depend on the
 weights): Meta-World-sized (1 camera 84x84, no proprio, chunk 10) and xArm-sized (4 cameras
@@ -28,6 +30,7 @@ writes JSON.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
@@ -122,6 +125,8 @@ def main() -> int:
     ap.add_argument("--hz", type=float, default=10.0)
     ap.add_argument("--runtimes", default="torch", help="server --runtime values to run in turn (torch,onnx)")
     ap.add_argument("--images", default="raw,jpeg", help="frame encodings to run (raw, jpeg)")
+    ap.add_argument("--solo-threads", default="auto",
+                    help="onnx: the server's --solo-threads values, comma-separated (auto = its default)")
     ap.add_argument("--out", default="benchmarks/results/serve_latency.json")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # this process only runs clients
@@ -135,7 +140,7 @@ def main() -> int:
     before = load_info()
     info = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": machine_info(),
             "server_threads": args.threads, "precision": args.precision, "max_batch": args.max_batch,
-            "hz": args.hz, "runtimes": args.runtimes.split(","), "requests_per_robot": {n: per_robot(int(n)) for n in args.clients.split(",")},
+            "hz": args.hz, "runtimes": args.runtimes.split(","), "solo_threads": args.solo_threads.split(","), "requests_per_robot": {n: per_robot(int(n)) for n in args.clients.split(",")},
             "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
     print(f"# {info['command']}\n# {info['machine']['cpu']}, {info['machine']['cores']} cores, torch "
           f"{info['machine']['torch']}, server threads {args.threads}, {args.precision}, max batch "
@@ -146,22 +151,31 @@ def main() -> int:
             ck = random_checkpoint(Path(tmp) / name, **MODELS[name])
             for rt in args.runtimes.split(","):
                 extra = ["--runtime", rt, "--export-dir", str(Path(tmp) / name / "onnx")] if rt != "torch" else []
-                with ServerProcess(ck, "--quiet", "--no-new-instructions", "--precision", args.precision,
-                                   "--max-batch", str(args.max_batch), *extra, threads=args.threads,
-                                   start_timeout=300) as srv:
-                    meta = PolicyClient(srv.url).metadata
+                solos = args.solo_threads.split(",") if rt == "onnx" else ["auto"]
+                with contextlib.ExitStack() as stack:
+                    servers = {}
+                    for solo in solos:
+                        flag = [] if solo == "auto" else ["--solo-threads", solo]
+                        servers[solo] = stack.enter_context(ServerProcess(
+                            ck, "--quiet", "--no-new-instructions", "--precision", args.precision,
+                            "--max-batch", str(args.max_batch), *extra, *flag, threads=args.threads,
+                            start_timeout=300))
+                    meta = PolicyClient(servers[solos[0]].url).metadata
                     for n in (int(x) for x in args.clients.split(",")):
                         for jpeg in (enc == "jpeg" for enc in args.images.split(",")):
-                            r = {"model": name, "runtime": rt,
-                                 **one_setting(srv.url, meta, n, jpeg, per_robot(n), args.hz)}
-                            rows.append(r)
-                            p99 = "—" if r["rtt_p99_ms"] is None else f"{r['rtt_p99_ms']:.1f}"
-                            cp99 = "—" if r["call_p99_ms"] is None else f"{r['call_p99_ms']:.1f}"
-                            print(f"{name:9s} {rt:5s} {n:3d} clients {r['images']:4s} {r['request_bytes'] / 1024:7.1f}"
-                                  f" KiB  n {r['n']:5d}  rtt p50 {r['rtt_p50_ms']:6.1f} p95 {r['rtt_p95_ms']:6.1f} "
-                                  f"p99 {p99:>6s} ms | with encoding p50 {r['call_p50_ms']:6.1f} p99 {cp99:>6s}"
-                                  f"  (infer p50 {r['infer_p50_ms']:6.1f} p95 {r['infer_p95_ms']:6.1f}, queue {r['queue_p50_ms']:6.1f}) missed "
-                                  f"{r['missed_deadlines']}", flush=True)
+                            for solo, srv in servers.items():
+                                r = {"model": name, "runtime": rt, "solo_threads": solo,
+                                     **one_setting(srv.url, meta, n, jpeg, per_robot(n), args.hz)}
+                                rows.append(r)
+                                p99 = "—" if r["rtt_p99_ms"] is None else f"{r['rtt_p99_ms']:.1f}"
+                                cp99 = "—" if r["call_p99_ms"] is None else f"{r['call_p99_ms']:.1f}"
+                                tag = f"{rt}/{solo}" if rt == "onnx" else rt
+                                print(f"{name:9s} {tag:10s} {n:3d} clients {r['images']:4s} "
+                                      f"{r['request_bytes'] / 1024:7.1f} KiB  n {r['n']:5d}  rtt p50 "
+                                      f"{r['rtt_p50_ms']:6.1f} p95 {r['rtt_p95_ms']:6.1f} p99 {p99:>6s} ms | with "
+                                      f"encoding p50 {r['call_p50_ms']:6.1f} p99 {cp99:>6s}  (infer p50 "
+                                      f"{r['infer_p50_ms']:6.1f} p95 {r['infer_p95_ms']:6.1f}, queue "
+                                      f"{r['queue_p50_ms']:6.1f}) missed {r['missed_deadlines']}", flush=True)
     info["load"] = quiet_label(before, load_info(), own_threads=args.threads + 1)  # server + this client process
     print(f"# {info['load']['label']}")
     out = Path(args.out)

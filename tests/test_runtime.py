@@ -165,7 +165,7 @@ def test_serve_with_onnx_runtime(setup):
 
     ck, export, _ = setup
     local = Policy.from_export(export)
-    with ServerProcess(ck, "--runtime", "onnx", "--export-dir", str(export)) as srv:
+    with ServerProcess(ck, "--runtime", "onnx", "--export-dir", str(export), "--solo-threads", "1", threads=2) as srv:
         client = PolicyClient(srv.url, timeout=10)
         assert client.metadata["runtime"] == "onnx" and client.metadata["accepts_new_instructions"] is False
         for t in range(4):
@@ -177,6 +177,47 @@ def test_serve_with_onnx_runtime(setup):
             client.infer({"images": {c: v[0] for c, v in _obs(1, 0)["images"].items()},
                           "proprio": np.zeros(PDIM, np.float32), "instruction": "an instruction never trained"})
         client.close()
+
+
+def test_solo_session_runs_lone_rows_and_gives_the_same_actions(setup):
+    _, export, _ = setup
+    plain = Policy.from_export(export, threads=2)
+    dual = Policy.from_export(export, threads=2, solo_threads=1)
+    assert plain.backend.solo is None and dual.backend.solo is not None
+    calls = []
+    for name in ("net", "solo"):
+        net = getattr(dual.backend, name)
+        net.run = (lambda f, tag: lambda inputs: calls.append(tag) or f(inputs))(net.run, name)
+    for p in (plain, dual):
+        p.reset(num_envs=2)
+    for t in range(6):
+        ids = [0, 1] if t % 2 else [0]
+        obs = _obs(len(ids), 80 + t)
+        assert np.abs(plain.act(obs, env_ids=ids) - dual.act(obs, env_ids=ids)).max() < 1e-5
+    assert calls == ["solo", "net"] * 3
+    assert np.abs(plain._ens.buf - dual._ens.buf).max() < 1e-5
+
+
+def test_serve_solo_threads_default_and_errors(setup, monkeypatch, capsys):
+    import argparse
+
+    from baku.cli import UserError, main
+    from baku.commands import serve
+
+    def args(**kw):
+        return argparse.Namespace(**{"solo_threads": None, "threads": 0, **kw})
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    assert serve.solo_threads(args()) == 1 and serve.solo_threads(args(threads=2)) == 1
+    assert serve.solo_threads(args(threads=1)) == 0  # the one session already has one thread
+    assert serve.solo_threads(args(solo_threads=0)) == 0 and serve.solo_threads(args(solo_threads=3)) == 3
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(8)))
+    assert serve.solo_threads(args()) == 0  # measured on 2 cores only: off elsewhere
+    with pytest.raises(UserError, match="--solo-threads -1"):
+        serve.solo_threads(args(solo_threads=-1))
+    ck = setup[0]
+    assert main(["serve", str(ck), "--solo-threads", "1", "--port", "0"]) == 2
+    assert "--solo-threads applies to --runtime onnx" in capsys.readouterr().err
 
 
 def test_eval_command_with_onnx_runtime(tmp_path, capsys):

@@ -62,15 +62,16 @@ class Policy:
 
     @classmethod
     def from_checkpoint(cls, path, device: str = "cpu", runtime: str = "torch", export_dir=None, threads: int = 0,
-                        deterministic: bool = False, **kw) -> "Policy":
+                        deterministic: bool = False, solo_threads: int = 0, **kw) -> "Policy":
         """runtime "onnx": export the checkpoint into ``export_dir`` (reused if it holds this checkpoint's
-        export; default a temporary folder) and run it on ONNX Runtime with ``threads`` (0 = its default).
-        A path that is an export folder itself loads it (``from_export``)."""
+        export; default a temporary folder) and run it on ONNX Runtime with ``threads`` (0 = its default);
+        ``solo_threads`` > 0 runs batches of one row on a second session with that many threads
+        (``OnnxBackend``). A path that is an export folder itself loads it (``from_export``)."""
         from baku.export.runtime import check_runtime, is_export
 
         check_runtime(runtime)
         if runtime == "onnx" and is_export(path):
-            return cls.from_export(path, threads=threads, **kw)
+            return cls.from_export(path, threads=threads, solo_threads=solo_threads, **kw)
         meta = read_meta(path)
         cfg = from_dict(meta["config"])
         model = make_model(cfg, ModelSpec(**meta["spec"]), meta["stats"])  # model.arch: BAKU, RT-1 or MT-ACT
@@ -82,7 +83,7 @@ class Policy:
             from baku.export.runtime import OnnxBackend, drop_temporary, ensure_export
 
             folder = ensure_export(model, meta, export_dir, deterministic=deterministic)
-            backend = OnnxBackend(folder, threads)
+            backend = OnnxBackend(folder, threads, solo_threads=solo_threads)
             if export_dir is None:
                 drop_temporary(folder)
             backend.check_against(model)
@@ -90,12 +91,12 @@ class Policy:
         return cls(model, meta, device=device, **kw)
 
     @classmethod
-    def from_export(cls, folder, threads: int = 0, **kw) -> "Policy":
+    def from_export(cls, folder, threads: int = 0, solo_threads: int = 0, **kw) -> "Policy":
         """A policy from an export folder alone (``baku export CKPT --format onnx``), run on ONNX Runtime.
         The model object only describes the network (sizes, config); its weights are never used."""
         from baku.export.runtime import OnnxBackend
 
-        backend = OnnxBackend(folder, threads)
+        backend = OnnxBackend(folder, threads, solo_threads=solo_threads)
         md = backend.meta
         model = make_model(from_dict(md["config"]), ModelSpec(**md["spec"]), md["stats"])
         backend.check_against(model)

@@ -47,6 +47,10 @@ def add_parser(sub) -> None:
     p.add_argument("--device", default="cpu", help="torch device for inference (cpu, cuda)")
     p.add_argument("--threads", type=int, default=0,
                    help="compute threads, torch's or ONNX Runtime's (0 = the runtime's default)")
+    p.add_argument("--solo-threads", type=int, default=None, metavar="N",
+                   help="--runtime onnx: run a lone robot's request (a batch of one) on a second ONNX Runtime "
+                        "session with N threads, batches of several on --threads; 0 = off. Default: 1 on a "
+                        "machine of 2 cores (the server's I/O keeps one; docs/performance.md), else off")
     p.add_argument("--max-batch", type=int, default=32,
                    help="requests of different robots run together in one forward pass (1 = no batching)")
     p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
@@ -101,6 +105,16 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+def solo_threads(args) -> int:
+    """The ONNX Runtime threads of batches of one row (0 = the --threads session runs them too)."""
+    if args.solo_threads is not None:
+        if args.solo_threads < 0:
+            raise UserError(f"--solo-threads {args.solo_threads} must be >= 0 (0 = off)")
+        return args.solo_threads
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return 1 if cores == 2 and args.threads != 1 else 0
+
+
 def run(args) -> int:
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port {args.port} is not a TCP port (0-65535)")
@@ -127,8 +141,10 @@ def run(args) -> int:
             raise UserError("--precision bf16 and --device apply to --runtime torch; ONNX Runtime runs fp32 on CPU")
         from baku.export.runtime import policy_from_args
         kw["allow_new_instructions"] = False  # the graph bakes in the trained instructions only
-        policy = policy_from_args(args, threads=args.threads, **kw)
+        policy = policy_from_args(args, threads=args.threads, solo_threads=solo_threads(args), **kw)
     else:
+        if args.solo_threads:
+            raise UserError("--solo-threads applies to --runtime onnx (torch runs every batch on --threads)")
         policy = Policy.from_checkpoint(args.checkpoint, device=args.device, **kw)
     d = policy.describe()
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))

@@ -96,13 +96,25 @@ def drop_temporary(folder: Path) -> None:
 
 
 class OnnxBackend:
-    """Policy's forward on ONNX Runtime: numpy graph inputs -> float32 chunks [N, q, A]."""
+    """Policy's forward on ONNX Runtime: numpy graph inputs -> float32 chunks [N, q, A].
+
+    solo_threads > 0 loads a second session of the same graph with that many intra-op threads and runs
+    every batch of one row on it, the others on the ``threads`` session. ``baku serve`` uses it: a lone
+    robot's forward then leaves a core to the server's event loop and decoding, while a micro-batch of
+    many robots still gets every thread (docs/performance.md, "One robot at 10 Hz"). The two sessions
+    compute the same function; their threads never run at once (one caller at a time).
+    """
 
     name = "onnx"
 
-    def __init__(self, folder, threads: int = 0, spin: bool = True, session_config: dict | None = None):
+    def __init__(self, folder, threads: int = 0, spin: bool = True, session_config: dict | None = None,
+                 solo_threads: int = 0):
         check_runtime("onnx")
         self.net = ExportedNetwork(folder, threads=threads, spin=spin, session_config=session_config)
+        self.solo = None
+        if solo_threads > 0 and solo_threads != threads:
+            self.solo = ExportedNetwork(folder, threads=solo_threads, spin=spin, session_config=session_config)
+        self.solo_threads = solo_threads if self.solo is not None else 0
         self.meta = self.net.meta
         self.folder = Path(folder)
 
@@ -120,6 +132,9 @@ class OnnxBackend:
                                   f"policy has {v!r}")
 
     def predict(self, batch: dict[str, np.ndarray]) -> np.ndarray:
+        """Graph inputs with N rows -> [N, q, A]; N = 1 runs on the solo session when there is one."""
+        if self.solo is not None and len(next(iter(batch.values()))) == 1:
+            return self.solo.run(batch)
         return self.net.run(batch)
 
 
