@@ -7,8 +7,8 @@
         --clients 1,16 --out benchmarks/results/serve_latency_runtimes.json   # both runtimes, one run
 
 ``--runtimes``: the server's ``--runtime`` (torch, onnx; several = one server each, run one after the
-other per model, so both appear in one JSON). ``--solo-threads auto,0,1``: with onnx, one server per value
-(``baku serve --solo-threads``; ``auto`` = its default), all started together and measured in turn at each
+other per model, so both appear in one JSON). ``--solo-threads 0,1``: with onnx, one server per value
+(``baku serve --solo-threads``; ``auto`` = its default, off), all started together and measured in turn at each
 robot count, so the variants are interleaved in one run.
 
 Two policy sizes, the real BAKU architecture with random weights (latency does not depend on the

@@ -198,24 +198,12 @@ def test_solo_session_runs_lone_rows_and_gives_the_same_actions(setup):
     assert np.abs(plain._ens.buf - dual._ens.buf).max() < 1e-5
 
 
-def test_serve_solo_threads_default_and_errors(setup, monkeypatch, capsys):
-    import argparse
+def test_serve_solo_threads_errors(setup, capsys):
+    from baku.cli import main
 
-    from baku.cli import UserError, main
-    from baku.commands import serve
-
-    def args(**kw):
-        return argparse.Namespace(**{"solo_threads": None, "threads": 0, **kw})
-
-    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
-    assert serve.solo_threads(args()) == 1 and serve.solo_threads(args(threads=2)) == 1
-    assert serve.solo_threads(args(threads=1)) == 0  # the one session already has one thread
-    assert serve.solo_threads(args(solo_threads=0)) == 0 and serve.solo_threads(args(solo_threads=3)) == 3
-    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(8)))
-    assert serve.solo_threads(args()) == 0  # measured on 2 cores only: off elsewhere
-    with pytest.raises(UserError, match="--solo-threads -1"):
-        serve.solo_threads(args(solo_threads=-1))
     ck = setup[0]
+    assert main(["serve", str(ck), "--runtime", "onnx", "--solo-threads", "-1", "--port", "0"]) == 2
+    assert "--solo-threads -1 must be >= 0" in capsys.readouterr().err
     assert main(["serve", str(ck), "--solo-threads", "1", "--port", "0"]) == 2
     assert "--solo-threads applies to --runtime onnx" in capsys.readouterr().err
 

@@ -47,10 +47,10 @@ def add_parser(sub) -> None:
     p.add_argument("--device", default="cpu", help="torch device for inference (cpu, cuda)")
     p.add_argument("--threads", type=int, default=0,
                    help="compute threads, torch's or ONNX Runtime's (0 = the runtime's default)")
-    p.add_argument("--solo-threads", type=int, default=None, metavar="N",
+    p.add_argument("--solo-threads", type=int, default=0, metavar="N",
                    help="--runtime onnx: run a lone robot's request (a batch of one) on a second ONNX Runtime "
-                        "session with N threads, batches of several on --threads; 0 = off. Default: 1 on a "
-                        "machine of 2 cores (the server's I/O keeps one; docs/performance.md), else off")
+                        "session with N threads, batches of several on --threads (default 0 = off; on 2 cores 1 "
+                        "cut a small model's 1-robot p99 and raised a large one's, docs/deploy.md#latency)")
     p.add_argument("--max-batch", type=int, default=32,
                    help="requests of different robots run together in one forward pass (1 = no batching)")
     p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
@@ -107,12 +107,9 @@ def _is_loopback(host: str) -> bool:
 
 def solo_threads(args) -> int:
     """The ONNX Runtime threads of batches of one row (0 = the --threads session runs them too)."""
-    if args.solo_threads is not None:
-        if args.solo_threads < 0:
-            raise UserError(f"--solo-threads {args.solo_threads} must be >= 0 (0 = off)")
-        return args.solo_threads
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return 1 if cores == 2 and args.threads != 1 else 0
+    if args.solo_threads < 0:
+        raise UserError(f"--solo-threads {args.solo_threads} must be >= 0 (0 = off)")
+    return args.solo_threads
 
 
 def run(args) -> int:
