@@ -40,6 +40,14 @@ def test_narrower_image_encoder_is_named_and_not_called_the_papers(tmp_path):
     assert "image encoder width" not in _summary(tmp_path, ["train.precision=fp32"], 84, "fast")
 
 
+def test_l1_loss_and_mlp_trunk_are_named_and_not_called_the_papers(tmp_path):
+    text = _summary(tmp_path, ["train.precision=bf16", "model.mlp_loss=l1"], 84, "fast")
+    assert "gpt trunk 8x256, mlp head (L1 loss), chunk 10" in text and "the paper's architecture" not in text
+    text = _summary(tmp_path, ["train.precision=bf16", "model.trunk=mlp"], 84, "fast")
+    assert "mlp trunk 256 wide, mlp head, chunk 10" in text and "8x256" not in text
+    assert "the paper's architecture" not in text and "L1" not in text
+
+
 def test_state_run_is_not_called_pixels(tmp_path):
     text = _summary(tmp_path, ["data.obs=state", "train.precision=fp32"], 0, "fast")
     assert "state observations" in text and "pixels" not in text.split("\n")[0]

@@ -291,9 +291,13 @@ def _setting_lines(cfg: dict, results: dict) -> tuple[str, str, str]:
     paper = (model.get("trunk") == "gpt" and model.get("head") == "mlp" and model.get("hidden_dim") == 256
              and model.get("n_layer") == 8 and (obs != "pixels" or width == 64))
     encoder = f"image encoder width {width} (the paper: 64), " if obs == "pixels" and width != 64 else ""
-    arch = (f"{encoder}{model.get('trunk', '?')} trunk {model.get('n_layer', '?')}x{model.get('hidden_dim', '?')}, "
-            f"{model.get('head', '?')} head, chunk {data.get('chunk', '?')}" + (" (the paper's architecture)"
-                                                                               if paper else ""))
+    trunk = (f"mlp trunk {model.get('hidden_dim', '?')} wide" if model.get("trunk") == "mlp" else
+             f"{model.get('trunk', '?')} trunk {model.get('n_layer', '?')}x{model.get('hidden_dim', '?')}")
+    head = model.get("head", "?") + (" head (L1 loss)" if model.get("head") == "mlp" and model.get("mlp_loss") == "l1"
+                                     else " head")
+    paper = paper and model.get("mlp_loss", "mse") == "mse"
+    arch = (f"{encoder}{trunk}, {head}, chunk {data.get('chunk', '?')}" + (" (the paper's architecture)"
+                                                                        if paper else ""))
     precision = train.get("precision", "precision unknown")
     limit = train.get("time_limit_min") or 0
     suite = {"metaworld": "Meta-World", "libero": "LIBERO"}.get(results.get("suite"), results.get("suite", "?"))
