@@ -127,3 +127,16 @@ def test_lever_rows_train_with_their_overrides(toy, tmp_path):
     assert [c["data"]["augment"] for c in cfgs] == ["none", "shift"]
     assert "success per train hour" in (tmp_path / "ablation_augment.md").read_text()
     assert len(res["rows"]) == 2
+
+
+def test_loss_rows_train_the_squared_and_the_absolute_error(toy, tmp_path):
+    # one step: the logged loss (a mean over the log window) is that step's, beside its mse (and l1)
+    run_group("loss", apply_overrides(_base(toy), ["train.steps=1"]), tmp_path, None, log=lambda *_: None)
+    rows = []
+    for i, want in enumerate(["mse", "l1"]):
+        assert json.loads((tmp_path / f"loss-{i}" / "config.json").read_text())["model"]["mlp_loss"] == want
+        log = [json.loads(line) for line in (tmp_path / f"loss-{i}" / "log.jsonl").read_text().splitlines()]
+        rows.append([r for r in log if "loss" in r and "mse" in r][-1])
+    mse_row, l1_row = rows
+    assert "l1" not in mse_row and abs(mse_row["loss"] - mse_row["mse"]) < 1e-6
+    assert abs(l1_row["loss"] - l1_row["l1"]) < 1e-6 and abs(l1_row["loss"] - l1_row["mse"]) > 1e-4

@@ -67,6 +67,8 @@ GROUPS: dict[str, list[Row]] = {
                  Row("cosine, 200-step warm-up, lr 3e-4",
                      ["train.schedule=cosine", "train.warmup_steps=200", "train.lr=3e-4"], NONE3)],
     "ema": [Row("no EMA (paper)", [], NONE3), Row("EMA 0.999", ["train.ema=0.999"], NONE3)],
+    "loss": [Row("squared error (paper, up to scale)", [], NONE3),
+             Row("absolute error (L1, as ACT)", ["model.mlp_loss=l1"], NONE3)],
     # The paper's Table 1: BAKU against its baselines on the same data (baku compare adds per-task rows and
     # parameter counts; docs/baselines.md). The paper's real-robot column is not a suite here.
     "baselines": [Row("BAKU", [], (0.90, 0.79, 0.70)), Row("RT-1", ARCH_OVERRIDES["rt1"], (0.16, 0.65, 0.66)),
