@@ -185,3 +185,15 @@ def test_mlp_l1_loss_is_the_masked_mean_absolute_error():
     mse_head = HEADS["mlp"](D, A, Q, ModelConfig(head_hidden=32, head_layers=2))
     mse_head.load_state_dict(head.state_dict())
     assert torch.allclose(mse_head.loss(feat, target, mask)["loss"], want_mse, atol=1e-6)
+
+
+def test_mlp_loss_l1_is_refused_where_no_mlp_head_trains():
+    from baku.config import ConfigError, apply_overrides, preset
+
+    assert apply_overrides(preset("metaworld"), ["model.mlp_loss=l1"]).model.mlp_loss == "l1"
+    with pytest.raises(ConfigError, match="model.mlp_loss=l1 applies to BAKU's MLP head.*model.head=gmm"):
+        apply_overrides(preset("metaworld"), ["model.mlp_loss=l1", "model.head=gmm"])
+    with pytest.raises(ConfigError, match="model.mlp_loss=l1 .*model.arch=mtact"):
+        apply_overrides(preset("mtact-metaworld"), ["model.mlp_loss=l1"])
+    with pytest.raises(ConfigError, match="mlp_loss"):
+        apply_overrides(preset("metaworld"), ["model.mlp_loss=huber"])

@@ -464,6 +464,9 @@ def validate(cfg: Config) -> None:
         (not (cfg.data.val_episodes and cfg.data.val_fraction), "data.val_episodes and data.val_fraction: "
                                                                 "hold out episodes by name or by fraction, not both "
                                                                 "(with data.val_episodes, set data.val_fraction=0)"),
+        (cfg.model.mlp_loss == "mse" or (cfg.model.head == "mlp" and cfg.model.arch == "baku"),
+         f"model.mlp_loss={cfg.model.mlp_loss} applies to BAKU's MLP head (model.head=mlp, model.arch=baku); "
+         f"this config has model.head={cfg.model.head}, model.arch={cfg.model.arch}"),
         (cfg.train.steps >= 1, "train.steps must be >= 1"),
         (cfg.train.time_limit_min >= 0, f"train.time_limit_min={cfg.train.time_limit_min} must be >= 0 (0 = off)"),
         (cfg.train.batch_size >= 1, "train.batch_size must be >= 1"),

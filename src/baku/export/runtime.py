@@ -99,10 +99,11 @@ class OnnxBackend:
     """Policy's forward on ONNX Runtime: numpy graph inputs -> float32 chunks [N, q, A].
 
     solo_threads > 0 loads a second session of the same graph with that many intra-op threads and runs
-    every batch of one row on it, the others on the ``threads`` session. ``baku serve`` uses it: a lone
-    robot's forward then leaves a core to the server's event loop and decoding, while a micro-batch of
-    many robots still gets every thread (docs/performance.md, "One robot at 10 Hz"). The two sessions
-    compute the same function; their threads never run at once (one caller at a time).
+    every batch of one row on it, the others on the ``threads`` session (``baku serve --solo-threads``, off
+    by default): a lone robot's forward can leave a core to the server's event loop and decoding while a
+    micro-batch of many robots still gets every thread. On 2 cores that tightened a small model's 1-robot
+    tail and lengthened a large one's (docs/deploy.md, "Latency"). The two sessions compute the same
+    function; their threads never run at once (one caller at a time).
     """
 
     name = "onnx"
@@ -114,7 +115,6 @@ class OnnxBackend:
         self.solo = None
         if solo_threads > 0 and solo_threads != threads:
             self.solo = ExportedNetwork(folder, threads=solo_threads, spin=spin, session_config=session_config)
-        self.solo_threads = solo_threads if self.solo is not None else 0
         self.meta = self.net.meta
         self.folder = Path(folder)
 
