@@ -288,14 +288,13 @@ def _setting_lines(cfg: dict, results: dict) -> tuple[str, str, str]:
     seen = (f"{size}x{size} pixels, {results.get('render', '?')} render setting" if obs == "pixels" else
             "state observations")
     width = model.get("encoder_width", 64)  # configs written before the key existed had the paper's 64
-    paper = (model.get("trunk") == "gpt" and model.get("head") == "mlp" and model.get("hidden_dim") == 256
-             and model.get("n_layer") == 8 and (obs != "pixels" or width == 64))
+    paper = (model.get("trunk") == "gpt" and model.get("head") == "mlp" and model.get("mlp_loss", "mse") == "mse"
+             and model.get("hidden_dim") == 256 and model.get("n_layer") == 8 and (obs != "pixels" or width == 64))
     encoder = f"image encoder width {width} (the paper: 64), " if obs == "pixels" and width != 64 else ""
     trunk = (f"mlp trunk {model.get('hidden_dim', '?')} wide" if model.get("trunk") == "mlp" else
              f"{model.get('trunk', '?')} trunk {model.get('n_layer', '?')}x{model.get('hidden_dim', '?')}")
     head = model.get("head", "?") + (" head (L1 loss)" if model.get("head") == "mlp" and model.get("mlp_loss") == "l1"
                                      else " head")
-    paper = paper and model.get("mlp_loss", "mse") == "mse"
     arch = (f"{encoder}{trunk}, {head}, chunk {data.get('chunk', '?')}" + (" (the paper's architecture)"
                                                                         if paper else ""))
     precision = train.get("precision", "precision unknown")
