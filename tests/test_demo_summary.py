@@ -44,7 +44,7 @@ def test_l1_loss_and_mlp_trunk_are_named_and_not_called_the_papers(tmp_path):
     text = _summary(tmp_path, ["train.precision=bf16", "model.mlp_loss=l1"], 84, "fast")
     assert "gpt trunk 8x256, mlp head (L1 loss), chunk 10" in text and "the paper's architecture" not in text
     text = _summary(tmp_path, ["train.precision=bf16", "model.trunk=mlp"], 84, "fast")
-    assert "mlp trunk 256 wide, mlp head, chunk 10" in text and "8x256" not in text
+    assert "mlp trunk 256 wide (the paper: an 8-layer Transformer), mlp head, chunk 10" in text and "8x256" not in text
     assert "the paper's architecture" not in text and "L1" not in text
 
 

@@ -6,10 +6,10 @@ so that ``make demo`` with its set-up stays near 30 minutes):
 1. **collect** scripted-expert demonstrations for the MT10 tasks at 84x84 (lowpoly render setting:
    shadows, reflections, MSAA off, meshes drawn at a tenth of their triangles), in parallel worker processes;
 2. **train** the paper's BAKU architecture (FiLM ResNet-18 stem + 2 stages, 8-layer GPT trunk, MLP
-   head, chunk 10, temporal ensembling; the image encoder at half width where training runs in fp32,
-   see ``encoder_width``) for as many steps as the budget leaves after collection and
-   a reserve for evaluation (``train.time_limit_min``; a fixed ``--steps`` instead when ``--minutes 0``),
-   so that a slower CPU trains fewer steps rather than overrunning;
+   head, chunk 10, temporal ensembling; where training runs in fp32, the image encoder at half width and
+   the paper's MLP-trunk ablation, see ``encoder_width`` and ``trunk``) for as many steps as the budget
+   leaves after collection and a reserve for evaluation (``train.time_limit_min``; a fixed ``--steps``
+   instead when ``--minutes 0``), so that a slower CPU trains fewer steps rather than overrunning;
 3. **evaluate** 10 episodes per task on evaluation seeds disjoint from the demonstrations;
 4. write a **report folder**: resolved config, training curve, success table and chart,
    videos, and ``summary.md`` with the headline numbers and the wall time of each stage.
@@ -105,34 +105,83 @@ FP32_ENCODER_WIDTH = 32
 so half the paper's width (~2x the steps in the same minutes) is the better trade. Measured on an AMD EPYC Zen 3,
 25-min budget: width 64 0.57 (1,580 steps), 32 0.63 (3,499 steps); width 64 at 41.5 min of training 0.62."""
 
+FP32_TRUNK = "mlp"
+"""The demo's observation trunk where training runs in fp32: the paper's MLP-trunk ablation (0.78 against the
+Transformer's 0.79 on Meta-World), whose step is 1.39x the 8-layer Transformer's at width 32 on an AMD EPYC Zen 3
+(benchmarks/model_step.py). Same success at equal steps there; in the 25-minute budget, one machine, runs interleaved:
+0.66-0.73 over four seeds (280/400) against the Transformer's 0.63-0.64 over three (190/300), docs/results.md."""
+
+_TRUNK_KEYS = ("model.trunk", "model.n_layer", "model.n_head", "model.arch")
+"""Overrides that say which trunk the user wants: any of them keeps the preset's (the paper's) trunk rule out."""
+
+
+def _given(dc: DemoConfig, keys) -> str | None:
+    """The first of ``keys`` set in the demo's overrides, or None."""
+    for o in dc.overrides:
+        key = o.split("=", 1)[0].strip()
+        if key in keys:
+            return key
+    return None
+
+
+def _resumed_model(cfg):
+    """The model section of the run being resumed (None when this is a fresh run)."""
+    existing = Path(cfg.train.out_dir) / cfg.train.run_name / "config.json"
+    if not existing.exists():
+        return None
+    from baku.config import from_dict
+
+    return from_dict(json.loads(existing.read_text())).model
+
+
+def _precision(cfg, precision: tuple[str, str] | None) -> tuple[str, str]:
+    if precision is not None:
+        return precision
+    from baku.train.loop import device_type
+    from baku.train.precision import resolve_precision
+
+    p = resolve_precision(cfg.train.precision, device_type(cfg.train.device), kernels_available=False)
+    return p.precision, p.reason
+
 
 def encoder_width(dc: DemoConfig, cfg, precision: tuple[str, str] | None = None) -> tuple[int, str]:
     """The image-encoder width the demo trains with, and why. A width given in the overrides wins; a run being
     resumed keeps its own; otherwise the paper's 64 where training runs in bf16 (CPU with native bf16, or a GPU)
     and FP32_ENCODER_WIDTH where it runs in fp32. ``precision``: (resolved precision, reason), injected by
     tests; resolved from ``cfg.train`` as the trainer will when None."""
-    if any(o.split("=", 1)[0].strip() == "model.encoder_width" for o in dc.overrides):
+    if _given(dc, ("model.encoder_width",)):
         return cfg.model.encoder_width, "model.encoder_width given"
-    existing = Path(cfg.train.out_dir) / cfg.train.run_name / "config.json"
-    if existing.exists():
-        from baku.config import from_dict
-
-        return from_dict(json.loads(existing.read_text())).model.encoder_width, "the width of the run being resumed"
-    if precision is None:
-        from baku.train.loop import device_type
-        from baku.train.precision import resolve_precision
-
-        p = resolve_precision(cfg.train.precision, device_type(cfg.train.device), kernels_available=False)
-        precision = (p.precision, p.reason)
+    resumed = _resumed_model(cfg)
+    if resumed is not None:
+        return resumed.encoder_width, "the width of the run being resumed"
+    precision = _precision(cfg, precision)
     if precision[0] == "bf16":  # the preset's width, the paper's
         return cfg.model.encoder_width, f"the paper's width; training runs in bf16 ({precision[1]})"
     return FP32_ENCODER_WIDTH, (f"training runs in fp32 ({precision[1]}): compute-bound, so half the paper's 64, "
                                 "which trains ~2x the steps in the same minutes (docs/metaworld.md)")
 
 
+def trunk(dc: DemoConfig, cfg, precision: tuple[str, str] | None = None) -> tuple[str, str]:
+    """The observation trunk the demo trains, and why: as ``encoder_width``, with FP32_TRUNK where training runs
+    in fp32. Any of _TRUNK_KEYS in the overrides keeps the config's trunk (``model.n_layer=4`` means a 4-layer
+    Transformer, not an MLP), and so does a baseline architecture, which has no BAKU trunk to swap."""
+    key = _given(dc, _TRUNK_KEYS)
+    if key:
+        return cfg.model.trunk, f"{key} given"
+    resumed = _resumed_model(cfg)
+    if resumed is not None:
+        return resumed.trunk, "the trunk of the run being resumed"
+    precision = _precision(cfg, precision)
+    if precision[0] == "bf16":
+        return cfg.model.trunk, f"the paper's trunk; training runs in bf16 ({precision[1]})"
+    return FP32_TRUNK, (f"training runs in fp32 ({precision[1]}): the paper's MLP-trunk ablation, whose step is "
+                        "~1.4x the Transformer's here (docs/metaworld.md)")
+
+
 def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 0.0,
                  precision: tuple[str, str] | None = None):
-    """The training config of the demo and why its image encoder has the width it has."""
+    """The training config of the demo, and why its image encoder and trunk are what they are:
+    (config, {"encoder_width": why, "trunk": why})."""
     from baku.config import apply_overrides, preset
 
     steps = dc.steps or MAX_STEPS
@@ -144,8 +193,10 @@ def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 
                  f"train.time_limit_min={time_limit_min:.2f}", f"train.progress={str(dc.progress).lower()}",
                  *dc.overrides]
     cfg = apply_overrides(cfg, overrides)
-    width, why = encoder_width(dc, cfg, precision)
-    return apply_overrides(cfg, [f"model.encoder_width={width}"]), why
+    width, width_why = encoder_width(dc, cfg, precision)
+    name, trunk_why = trunk(dc, cfg, precision)
+    return (apply_overrides(cfg, [f"model.encoder_width={width}", f"model.trunk={name}"]),
+            {"encoder_width": width_why, "trunk": trunk_why})
 
 
 EVAL_MARGIN_S = 45.0
@@ -228,8 +279,9 @@ def run_demo(dc: DemoConfig) -> dict:
         print(f"== budget {dc.minutes:g} min: collection took {plan['collect_and_setup_s']:.0f} s, "
               f"{plan['eval_reserve_s']:.0f} s kept for evaluation; training gets {plan['time_limit_min']:.1f} min",
               flush=True)
-    cfg, width_why = train_config(dc, data, out, plan["time_limit_min"])
-    print(f"== image encoder width {cfg.model.encoder_width}: {width_why}", flush=True)
+    cfg, why = train_config(dc, data, out, plan["time_limit_min"])
+    print(f"== image encoder width {cfg.model.encoder_width}: {why['encoder_width']}", flush=True)
+    print(f"== observation trunk {cfg.model.trunk}: {why['trunk']}", flush=True)
     done = trained_steps(run_dir)
     if done >= cfg.train.steps:
         print(f"== train: {run_dir} already has step {done}; skipping")
@@ -263,7 +315,8 @@ def run_demo(dc: DemoConfig) -> dict:
                          "config": str(report / "config.json")},
                "machine": f"{cpu_info().describe()}; {os.cpu_count()} CPUs",
                "torch_threads": cfg.train.threads or os.cpu_count(),
-               "encoder_width": {"width": cfg.model.encoder_width, "why": width_why},
+               "encoder_width": {"width": cfg.model.encoder_width, "why": why["encoder_width"]},
+               "trunk": {"trunk": cfg.model.trunk, "why": why["trunk"]},
                # this invocation's steps over its training time: a resumed run's earlier steps are not in it
                "train_samples_per_s": (round((steps - done) * dc.batch_size / timings["train"], 1)
                                        if timings.get("train") else None)}
@@ -291,7 +344,8 @@ def _setting_lines(cfg: dict, results: dict) -> tuple[str, str, str]:
     paper = (model.get("trunk") == "gpt" and model.get("head") == "mlp" and model.get("mlp_loss", "mse") == "mse"
              and model.get("hidden_dim") == 256 and model.get("n_layer") == 8 and (obs != "pixels" or width == 64))
     encoder = f"image encoder width {width} (the paper: 64), " if obs == "pixels" and width != 64 else ""
-    trunk = (f"mlp trunk {model.get('hidden_dim', '?')} wide" if model.get("trunk") == "mlp" else
+    trunk = (f"mlp trunk {model.get('hidden_dim', '?')} wide (the paper: an 8-layer Transformer)"
+             if model.get("trunk") == "mlp" else
              f"{model.get('trunk', '?')} trunk {model.get('n_layer', '?')}x{model.get('hidden_dim', '?')}")
     head = model.get("head", "?") + (" head (L1 loss)" if model.get("head") == "mlp" and model.get("mlp_loss") == "l1"
                                      else " head")
