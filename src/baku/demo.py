@@ -7,7 +7,7 @@ so that ``make demo`` with its set-up stays near 30 minutes):
    shadows, reflections, MSAA off, meshes drawn at a tenth of their triangles), in parallel worker processes;
 2. **train** the paper's BAKU architecture (FiLM ResNet-18 stem + 2 stages, 8-layer GPT trunk, MLP
    head, chunk 10, temporal ensembling; where training runs in fp32, the image encoder at half width and
-   the paper's MLP-trunk ablation, see ``encoder_width`` and ``trunk``) for as many steps as the budget
+   the paper's MLP-trunk ablation, see ``_FP32_RULES``) for as many steps as the budget
    leaves after collection and a reserve for evaluation (``train.time_limit_min``; a fixed ``--steps``
    instead when ``--minutes 0``), so that a slower CPU trains fewer steps rather than overrunning;
 3. **evaluate** 10 episodes per task on evaluation seeds disjoint from the demonstrations;
@@ -114,6 +114,17 @@ Transformer's 0.79 on Meta-World), whose step is 1.39x the 8-layer Transformer's
 _TRUNK_KEYS = ("model.trunk", "model.n_layer", "model.n_head", "model.arch")
 """Overrides that say which trunk the user wants: any of them keeps the preset's (the paper's) trunk rule out."""
 
+_FP32_RULES = (
+    # (model field, overrides that decide it when given, value in fp32, noun for the log, why in fp32)
+    ("encoder_width", ("model.encoder_width",), FP32_ENCODER_WIDTH, "width",
+     "compute-bound, so half the paper's 64, which trains ~2x the steps in the same minutes (docs/metaworld.md)"),
+    ("trunk", _TRUNK_KEYS, FP32_TRUNK, "trunk",
+     "the paper's MLP-trunk ablation, whose step is ~1.4x the Transformer's here (docs/metaworld.md)"),
+)
+"""Where training runs in fp32 the demo departs from the paper in these model fields. Each field, in order of
+precedence: the value given in the overrides (any of its keys), the value of the run being resumed, the paper's
+(the preset's) where training runs in bf16 (a CPU with native bf16, or a GPU), the fp32 value otherwise."""
+
 
 def _given(dc: DemoConfig, keys) -> str | None:
     """The first of ``keys`` set in the demo's overrides, or None."""
@@ -134,9 +145,8 @@ def _resumed_model(cfg):
     return from_dict(json.loads(existing.read_text())).model
 
 
-def _precision(cfg, precision: tuple[str, str] | None) -> tuple[str, str]:
-    if precision is not None:
-        return precision
+def _precision(cfg) -> tuple[str, str]:
+    """(precision, reason) as the trainer will resolve ``cfg.train.precision``."""
     from baku.train.loop import device_type
     from baku.train.precision import resolve_precision
 
@@ -144,44 +154,29 @@ def _precision(cfg, precision: tuple[str, str] | None) -> tuple[str, str]:
     return p.precision, p.reason
 
 
-def encoder_width(dc: DemoConfig, cfg, precision: tuple[str, str] | None = None) -> tuple[int, str]:
-    """The image-encoder width the demo trains with, and why. A width given in the overrides wins; a run being
-    resumed keeps its own; otherwise the paper's 64 where training runs in bf16 (CPU with native bf16, or a GPU)
-    and FP32_ENCODER_WIDTH where it runs in fp32. ``precision``: (resolved precision, reason), injected by
-    tests; resolved from ``cfg.train`` as the trainer will when None."""
-    if _given(dc, ("model.encoder_width",)):
-        return cfg.model.encoder_width, "model.encoder_width given"
+def fp32_choices(dc: DemoConfig, cfg, precision: tuple[str, str] | None = None) -> dict[str, tuple[object, str]]:
+    """{model field: (value, why)} for each of _FP32_RULES. ``precision``: (resolved precision, reason), injected
+    by tests; resolved from ``cfg.train`` as the trainer will when None (and only when a rule needs it)."""
     resumed = _resumed_model(cfg)
-    if resumed is not None:
-        return resumed.encoder_width, "the width of the run being resumed"
-    precision = _precision(cfg, precision)
-    if precision[0] == "bf16":  # the preset's width, the paper's
-        return cfg.model.encoder_width, f"the paper's width; training runs in bf16 ({precision[1]})"
-    return FP32_ENCODER_WIDTH, (f"training runs in fp32 ({precision[1]}): compute-bound, so half the paper's 64, "
-                                "which trains ~2x the steps in the same minutes (docs/metaworld.md)")
-
-
-def trunk(dc: DemoConfig, cfg, precision: tuple[str, str] | None = None) -> tuple[str, str]:
-    """The observation trunk the demo trains, and why: as ``encoder_width``, with FP32_TRUNK where training runs
-    in fp32. Any of _TRUNK_KEYS in the overrides keeps the config's trunk (``model.n_layer=4`` means a 4-layer
-    Transformer, not an MLP), and so does a baseline architecture, which has no BAKU trunk to swap."""
-    key = _given(dc, _TRUNK_KEYS)
-    if key:
-        return cfg.model.trunk, f"{key} given"
-    resumed = _resumed_model(cfg)
-    if resumed is not None:
-        return resumed.trunk, "the trunk of the run being resumed"
-    precision = _precision(cfg, precision)
-    if precision[0] == "bf16":
-        return cfg.model.trunk, f"the paper's trunk; training runs in bf16 ({precision[1]})"
-    return FP32_TRUNK, (f"training runs in fp32 ({precision[1]}): the paper's MLP-trunk ablation, whose step is "
-                        "~1.4x the Transformer's here (docs/metaworld.md)")
+    out = {}
+    for field, keys, fp32_value, noun, fp32_why in _FP32_RULES:
+        key = _given(dc, keys)
+        if key:
+            out[field] = getattr(cfg.model, field), f"{key} given"
+        elif resumed is not None:
+            out[field] = getattr(resumed, field), f"the {noun} of the run being resumed"
+        else:
+            precision = precision or _precision(cfg)
+            out[field] = ((getattr(cfg.model, field), f"the paper's {noun}; training runs in bf16 ({precision[1]})")
+                          if precision[0] == "bf16" else
+                          (fp32_value, f"training runs in fp32 ({precision[1]}): {fp32_why}"))
+    return out
 
 
 def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 0.0,
                  precision: tuple[str, str] | None = None):
     """The training config of the demo, and why its image encoder and trunk are what they are:
-    (config, {"encoder_width": why, "trunk": why})."""
+    (config, {"encoder_width": why, "trunk": why}), see _FP32_RULES."""
     from baku.config import apply_overrides, preset
 
     steps = dc.steps or MAX_STEPS
@@ -193,10 +188,9 @@ def train_config(dc: DemoConfig, data: Path, out: Path, time_limit_min: float = 
                  f"train.time_limit_min={time_limit_min:.2f}", f"train.progress={str(dc.progress).lower()}",
                  *dc.overrides]
     cfg = apply_overrides(cfg, overrides)
-    width, width_why = encoder_width(dc, cfg, precision)
-    name, trunk_why = trunk(dc, cfg, precision)
-    return (apply_overrides(cfg, [f"model.encoder_width={width}", f"model.trunk={name}"]),
-            {"encoder_width": width_why, "trunk": trunk_why})
+    choices = fp32_choices(dc, cfg, precision)
+    return (apply_overrides(cfg, [f"model.{field}={value}" for field, (value, _) in choices.items()]),
+            {field: why for field, (_, why) in choices.items()})
 
 
 EVAL_MARGIN_S = 45.0
