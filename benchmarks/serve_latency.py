@@ -9,7 +9,9 @@
 ``--runtimes``: the server's ``--runtime`` (torch, onnx; several = one server each, run one after the
 other per model, so both appear in one JSON). ``--solo-threads 0,1``: with onnx, one server per value
 (``baku serve --solo-threads``; ``auto`` = its default, off), all started together and measured in turn at each
-robot count, so the variants are interleaved in one run.
+robot count, so the variants are interleaved in one run. ``--inline on,off`` does the same for ``baku serve
+--inline`` (a lone request computed on its decode worker) against ``--no-inline`` (always handed to the
+inference thread); rows tagged ``/hand`` are the latter.
 
 Two policy sizes, the real BAKU architecture with random weights (latency does not depend on the
 weights): Meta-World-sized (1 camera 84x84, no proprio, chunk 10) and xArm-sized (4 cameras
@@ -127,6 +129,8 @@ def main() -> int:
     ap.add_argument("--images", default="raw,jpeg", help="frame encodings to run (raw, jpeg)")
     ap.add_argument("--solo-threads", default="auto",
                     help="onnx: the server's --solo-threads values, comma-separated (auto = its default)")
+    ap.add_argument("--inline", default="on",
+                    help="the server's --inline / --no-inline, comma-separated (on,off: one server each, interleaved)")
     ap.add_argument("--out", default="benchmarks/results/serve_latency.json")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # this process only runs clients
@@ -140,7 +144,8 @@ def main() -> int:
     before = load_info()
     info = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": machine_info(),
             "server_threads": args.threads, "precision": args.precision, "max_batch": args.max_batch,
-            "hz": args.hz, "runtimes": args.runtimes.split(","), "solo_threads": args.solo_threads.split(","), "requests_per_robot": {n: per_robot(int(n)) for n in args.clients.split(",")},
+            "hz": args.hz, "runtimes": args.runtimes.split(","), "solo_threads": args.solo_threads.split(","),
+            "inline": args.inline.split(","), "requests_per_robot": {n: per_robot(int(n)) for n in args.clients.split(",")},
             "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
     print(f"# {info['command']}\n# {info['machine']['cpu']}, {info['machine']['cores']} cores, torch "
           f"{info['machine']['torch']}, server threads {args.threads}, {args.precision}, max batch "
@@ -152,24 +157,26 @@ def main() -> int:
             for rt in args.runtimes.split(","):
                 extra = ["--runtime", rt, "--export-dir", str(Path(tmp) / name / "onnx")] if rt != "torch" else []
                 solos = args.solo_threads.split(",") if rt == "onnx" else ["auto"]
+                variants = [(solo, inl) for solo in solos for inl in args.inline.split(",")]
                 with contextlib.ExitStack() as stack:
                     servers = {}
-                    for solo in solos:
-                        flag = [] if solo == "auto" else ["--solo-threads", solo]
-                        servers[solo] = stack.enter_context(ServerProcess(
+                    for solo, inl in variants:
+                        flag = ([] if solo == "auto" else ["--solo-threads", solo]) + \
+                            (["--inline"] if inl == "on" else ["--no-inline"])
+                        servers[solo, inl] = stack.enter_context(ServerProcess(
                             ck, "--quiet", "--no-new-instructions", "--precision", args.precision,
                             "--max-batch", str(args.max_batch), *extra, *flag, threads=args.threads,
                             start_timeout=300))
-                    meta = PolicyClient(servers[solos[0]].url).metadata
+                    meta = PolicyClient(servers[variants[0]].url).metadata
                     for n in (int(x) for x in args.clients.split(",")):
                         for jpeg in (enc == "jpeg" for enc in args.images.split(",")):
-                            for solo, srv in servers.items():
-                                r = {"model": name, "runtime": rt, "solo_threads": solo,
+                            for (solo, inl), srv in servers.items():
+                                r = {"model": name, "runtime": rt, "solo_threads": solo, "inline": inl,
                                      **one_setting(srv.url, meta, n, jpeg, per_robot(n), args.hz)}
                                 rows.append(r)
                                 p99 = "—" if r["rtt_p99_ms"] is None else f"{r['rtt_p99_ms']:.1f}"
                                 cp99 = "—" if r["call_p99_ms"] is None else f"{r['call_p99_ms']:.1f}"
-                                tag = f"{rt}/{solo}" if rt == "onnx" else rt
+                                tag = (f"{rt}/{solo}" if rt == "onnx" else rt) + ("" if inl == "on" else "/hand")
                                 print(f"{name:9s} {tag:10s} {n:3d} clients {r['images']:4s} "
                                       f"{r['request_bytes'] / 1024:7.1f} KiB  n {r['n']:5d}  rtt p50 "
                                       f"{r['rtt_p50_ms']:6.1f} p95 {r['rtt_p95_ms']:6.1f} p99 {p99:>6s} ms | with "

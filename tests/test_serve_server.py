@@ -61,7 +61,8 @@ def test_round_trip_raw_and_jpeg(server):
     assert out["action"].shape == (ADIM,) and out["action"].dtype == np.float32
     assert out["chunk"].shape == (CHUNK, ADIM) and np.isfinite(out["chunk"]).all()
     assert np.allclose(out["action"], out["chunk"][0], atol=1e-5)  # first step: nothing to ensemble with
-    assert {"decode_ms", "queue_ms", "infer_ms", "server_ms", "batch"} == set(out["timing"]) and "rtt_ms" in out
+    assert {"decode_ms", "queue_ms", "infer_ms", "server_ms", "batch", "inline"} == set(out["timing"])
+    assert "rtt_ms" in out and out["timing"]["inline"] is True  # a lone request on an idle server
     assert out["step"] == 1
     jpg = PolicyClient(server.url, token=TOKEN, timeout=10, jpeg_quality=95)
     flat = obs(1)

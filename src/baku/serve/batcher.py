@@ -7,7 +7,11 @@ the two). The single inference thread takes *everything* queued when it becomes 
 calls ``policy.act(stacked_obs, env_ids=slots)`` once: with N robots the server does one
 batched forward instead of N sequential ones, which cuts the per-call overhead (kernel
 launches, Python, small-GEMM inefficiency) that dominates small models. A lone robot
-never waits for company: a request starts as soon as the thread is idle.
+never waits for company: a request starts as soon as the thread is idle. With ``inline`` (the
+default) such a request does not even change threads: ``run_or_submit``, called by the server's decode
+worker, runs it right there when nothing is queued or running, which saves the hand-over to the
+inference thread and back (a wake-up of each; the 1-robot tail is where it shows). Requests that
+arrive meanwhile queue and run together on the inference thread once it is done, as before.
 
 Two guarantees the server relies on:
 - **Instructions arrive embedded.** ``submit(..., embedding=...)`` carries the instruction's
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import time
 from concurrent.futures import Future
 
 import numpy as np
@@ -38,12 +43,16 @@ class _RetryAlone(Exception):
 
 
 class BatchedPolicy:
-    """policy: a Policy used only by this object (its model may be shared). max_batch: requests per forward."""
+    """policy: a Policy used only by this object (its model may be shared). max_batch: requests per forward.
+    inline: ``run_or_submit`` runs a request that finds the policy idle on the caller's thread."""
 
-    def __init__(self, policy: Policy, max_sessions: int = 64, max_batch: int = 32, precision: str = "fp32"):
+    def __init__(self, policy: Policy, max_sessions: int = 64, max_batch: int = 32, precision: str = "fp32",
+                 inline: bool = True):
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision {precision!r} is not fp32 or bf16")
         self.policy, self.max_batch, self.precision = policy, int(max_batch), precision
+        self.inline = bool(inline)
+        self._busy = False  # a batch is being computed (on the inference thread or inline)
         policy.reset(num_envs=int(max_sessions))
         self._free = list(range(int(max_sessions)))[::-1]
         self._lock = threading.Lock()       # guards the queue and the free list
@@ -81,7 +90,8 @@ class BatchedPolicy:
     def submit(self, slot: int, obs: dict, return_chunk: bool = False, embedding: np.ndarray | None = None) -> Future:
         """obs: one robot's observation with batch dimension 1 (as Session.decode makes it); embedding:
         float32[D] of ``obs["instruction"]`` (the server always passes it).
-        The future resolves to (action float32[A], chunk float32[q, A] or None, start time, batch size)."""
+        The future resolves to (action float32[A], chunk float32[q, A] or None, start time, batch size,
+        whether it ran inline)."""
         fut: Future = Future()
         if embedding is not None:
             obs = {**obs, "_embedding": np.asarray(embedding, np.float32)}
@@ -90,42 +100,75 @@ class BatchedPolicy:
             self._wake.notify()
         return fut
 
+    def run_or_submit(self, slot: int, obs: dict, return_chunk: bool = False,
+                      embedding: np.ndarray | None = None) -> Future:
+        """``submit``, except that a request finding nothing queued or running is computed on the calling
+        thread before this returns (its future is then done). Call it from a worker thread, never from an
+        event loop: it may take a forward pass's time."""
+        if not self.inline:
+            return self.submit(slot, obs, return_chunk, embedding)
+        fut: Future = Future()
+        if embedding is not None:
+            obs = {**obs, "_embedding": np.asarray(embedding, np.float32)}
+        item = (slot, obs, return_chunk, fut)
+        with self._wake:
+            if self._queue or self._busy or self._stop:
+                self._queue.append(item)
+                self._wake.notify()
+                return fut
+            self._busy = True
+        try:
+            self._finish([item], inline=True)
+        finally:
+            with self._wake:
+                self._busy = False
+                if self._queue:  # arrived during this forward: the inference thread takes them together
+                    self._wake.notify()
+        return fut
+
     def shutdown(self) -> None:
         with self._wake:
             self._stop = True
             self._wake.notify()
 
     def _run(self) -> None:
-        import time
-
         while True:
             with self._wake:
-                while not self._queue and not self._stop:
+                while (not self._queue or self._busy) and not self._stop:
                     self._wake.wait()
                 if self._stop:
                     for *_, fut in self._queue:
                         fut.cancel()
                     return
                 batch, self._queue = self._queue[:self.max_batch], self._queue[self.max_batch:]
-            t0 = time.perf_counter()
+                self._busy = True
             try:
-                results = self._act(batch)
-            except Exception:  # one bad observation must not fail the others: run them one by one
-                results = []
-                for item in batch:
-                    try:
-                        results.append(self._act([item])[0])
-                    except Exception as e:  # noqa: PERF203
-                        results.append(e)
-                n = 1
+                self._finish(batch)
+            finally:
+                with self._wake:
+                    self._busy = False
+
+    def _finish(self, batch: list, inline: bool = False) -> None:
+        """Compute one batch and resolve its futures (inline: on the thread that submitted it)."""
+        t0 = time.perf_counter()
+        try:
+            results = self._act(batch)
+        except Exception:  # one bad observation must not fail the others: run them one by one
+            results = []
+            for item in batch:
+                try:
+                    results.append(self._act([item])[0])
+                except Exception as e:  # noqa: PERF203
+                    results.append(e)
+            n = 1
+        else:
+            n = len(batch)
+            self.batches.append(n)
+        for (_, _, want_chunk, fut), r in zip(batch, results):
+            if isinstance(r, Exception):
+                fut.set_exception(r)
             else:
-                n = len(batch)
-                self.batches.append(n)
-            for (_, _, want_chunk, fut), r in zip(batch, results):
-                if isinstance(r, Exception):
-                    fut.set_exception(r)
-                else:
-                    fut.set_result((r[0], r[1] if want_chunk else None, t0, n))
+                fut.set_result((r[0], r[1] if want_chunk else None, t0, n, inline))
 
     def _embeddings(self, texts: list[str]) -> np.ndarray:
         """Policy.embed_instructions while a batch runs: the embeddings its requests carried."""

@@ -65,6 +65,7 @@ class PolicyServer:
     embed_fn: the text encoder (default MiniLM when the policy accepts new instructions).
     auth_backoff: seconds an address is locked out after its first wrong token (doubles per failure).
     ssl_context: serve TLS (``wss://``) with this server-side context.
+    inline: a request that finds the policy idle is computed on its decode worker (``BatchedPolicy.run_or_submit``).
     """
 
     def __init__(self, policy: Policy, token: str | None = None, max_message_bytes: int | None = None,
@@ -73,7 +74,7 @@ class PolicyServer:
                  idle_timeout: float = 300.0, evict_idle_after: float = 30.0, instruction_cache: int = 32,
                  max_instruction_chars: int = 1000, embed_queue: int = 2,
                  embed_fn: Callable[[list[str]], np.ndarray] | None = None, auth_backoff: float = 0.25,
-                 ssl_context: ssl.SSLContext | None = None):
+                 ssl_context: ssl.SSLContext | None = None, inline: bool = True):
         if max_message_bytes is None:
             max_message_bytes = message_limit(policy.describe(), max_instruction_chars)
         if max_message_bytes < 1024:
@@ -90,7 +91,8 @@ class PolicyServer:
         self._log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self.sessions: dict[str, Session] = {}
         self.pending = 0  # connections that have not said hello yet
-        self.batcher = BatchedPolicy(policy, max_sessions=max_clients, max_batch=max_batch, precision=precision)
+        self.batcher = BatchedPolicy(policy, max_sessions=max_clients, max_batch=max_batch, precision=precision,
+                                     inline=inline)
         self._decode_pool = ThreadPoolExecutor(max(1, decode_threads), thread_name_prefix="baku-decode")
         model = policy.model
         known = {s: model.instr_emb[i].detach().cpu().numpy() for i, s in enumerate(policy.spec.instructions)} \
@@ -292,19 +294,38 @@ class PolicyServer:
                 self.log(f"session {session.id} closed after {session.requests} requests; "
                          f"{len(self.sessions)} active")
 
-    async def _instruction(self, obs: dict) -> np.ndarray | None:
-        """The embedding of a language policy's instruction (validated, stripped in ``obs``): from the
-        table at once, or awaited from the embedding worker without holding any shared thread."""
+    def _checked_instruction(self, obs: dict) -> str | None:
+        """A language policy's instruction, validated and stripped (also in ``obs``); None without language."""
         if not self.policy.model.use_lang:
             return None
         if "instruction" not in obs:
             raise P.ProtocolError("bad_observation", "key 'instruction' is missing (this policy is conditioned on "
                                                      "language)")
         text = obs["instruction"] = self.instructions.check(obs["instruction"])
+        return text
+
+    async def _instruction(self, obs: dict) -> np.ndarray | None:
+        """The embedding of a language policy's instruction: from the table at once, or awaited from the
+        embedding worker without holding any shared thread."""
+        text = self._checked_instruction(obs)
+        if text is None:
+            return None
         emb = self.instructions.get(text)
         if emb is None:
             emb = await asyncio.wrap_future(self.instructions.request(text))
         return emb
+
+    def _decode_and_act(self, session: Session, msg: dict) -> tuple:
+        """On a decode worker: (obs, decode end time, future of the action). When the instruction's embedding
+        is at hand the request goes to the batcher from here, which computes it on this thread if the policy
+        is idle; a new instruction returns no future (the loop awaits its embedding, then submits)."""
+        obs = session.decode(msg["obs"])
+        text = self._checked_instruction(obs)
+        emb = None if text is None else self.instructions.get(text)
+        if text is not None and emb is None:
+            return obs, None, None
+        t_dec = time.perf_counter()
+        return obs, t_dec, self.batcher.run_or_submit(session.slot, obs, msg.get("return_chunk", False), embedding=emb)
 
     async def _respond(self, session: Session, raw) -> dict:
         """One request -> its reply (an error reply for anything malformed; never raises)."""
@@ -331,17 +352,18 @@ class PolicyServer:
                 await loop.run_in_executor(self._decode_pool, self.batcher.reset, session.slot)
                 session.step = 0
                 return {"type": "reset", "id": rid}
-            obs = await loop.run_in_executor(self._decode_pool, session.decode, msg["obs"])
-            emb = await self._instruction(obs)
-            t_dec = time.perf_counter()
-            action, chunk, t_start, batch = await asyncio.wrap_future(
-                self.batcher.submit(session.slot, obs, msg.get("return_chunk", False), embedding=emb))
+            obs, t_dec, fut = await loop.run_in_executor(self._decode_pool, self._decode_and_act, session, msg)
+            if fut is None:  # an instruction not embedded yet
+                emb = await self._instruction(obs)
+                t_dec = time.perf_counter()
+                fut = self.batcher.submit(session.slot, obs, msg.get("return_chunk", False), embedding=emb)
+            action, chunk, t_start, batch, inline = fut.result() if fut.done() else await asyncio.wrap_future(fut)
             t_done = time.perf_counter()
             session.step += 1
             reply = {"type": "action", "id": rid, "action": action, "step": session.step,
                      "timing": {"decode_ms": (t_dec - t_recv) * 1e3, "queue_ms": (t_start - t_dec) * 1e3,
                                 "infer_ms": (t_done - t_start) * 1e3, "server_ms": (t_done - t_recv) * 1e3,
-                                "batch": batch}}
+                                "batch": batch, "inline": inline}}
             if chunk is not None:
                 reply["chunk"] = chunk
             return reply
