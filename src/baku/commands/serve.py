@@ -11,7 +11,6 @@ not visible in ``ps``).
 from __future__ import annotations
 
 import argparse
-
 import ipaddress
 import os
 import sys
