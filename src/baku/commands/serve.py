@@ -52,9 +52,10 @@ def add_parser(sub) -> None:
                    help="--runtime onnx: run a lone robot's request (a batch of one) on a second ONNX Runtime "
                         "session with N threads, batches of several on --threads (default 0 = off; on 2 cores 1 "
                         "cut a small model's 1-robot p99 and raised a large one's, docs/deploy.md#latency)")
-    p.add_argument("--inline", action=argparse.BooleanOptionalAction, default=True,
+    p.add_argument("--inline", action=argparse.BooleanOptionalAction, default=None,
                    help="compute a request that finds the policy idle on the thread that decoded it, skipping "
-                        "the hand-over to the inference thread (default on; --no-inline always hands over)")
+                        "the hand-over to the inference thread (default: on with --runtime onnx, where it cut the "
+                        "1-robot p99, off with torch, where it did not; docs/deploy.md#latency)")
     p.add_argument("--max-batch", type=int, default=32,
                    help="requests of different robots run together in one forward pass (1 = no batching)")
     p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
@@ -154,7 +155,7 @@ def run(args) -> int:
                           max_batch=args.max_batch, max_pending=args.max_pending, idle_timeout=args.idle_timeout,
                           evict_idle_after=args.evict_idle_after, instruction_cache=args.instruction_cache,
                           max_instruction_chars=args.max_instruction_chars, ssl_context=tls,
-                          inline=args.inline)
+                          inline=args.inline if args.inline is not None else args.runtime == "onnx")
     if not _is_loopback(args.host) and token is None:
         print(f"baku serve: warning: listening on {args.host} without a token; anyone who can reach this port "
               "can drive your robot's policy (use --token-file)", file=sys.stderr)
