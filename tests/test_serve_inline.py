@@ -118,3 +118,23 @@ def test_inline_off_hands_every_request_over(checkpoint):
         assert all(f.result(30)[4] is False for f in futs) and set(bp.threads) == {"baku-infer"}
     finally:
         bp.shutdown()
+
+
+def test_server_default_is_inline_for_onnx_only(checkpoint):
+    """PolicyServer(inline=None): on for an ONNX Runtime policy, off for torch (where it measured slower)."""
+    from baku.policy import Policy
+    from baku.serve.server import PolicyServer
+
+    pol = Policy.from_checkpoint(checkpoint, allow_new_instructions=False)
+    for given, want in ((None, False), (True, True), (False, False)):
+        srv = PolicyServer(pol, inline=given)
+        try:
+            assert srv.batcher.inline is want, given
+        finally:
+            srv.close()
+    pol.runtime = "onnx"  # what an exported policy reports; the resolution reads only this
+    srv = PolicyServer(pol)
+    try:
+        assert srv.batcher.inline is True
+    finally:
+        srv.close()

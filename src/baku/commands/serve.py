@@ -155,7 +155,7 @@ def run(args) -> int:
                           max_batch=args.max_batch, max_pending=args.max_pending, idle_timeout=args.idle_timeout,
                           evict_idle_after=args.evict_idle_after, instruction_cache=args.instruction_cache,
                           max_instruction_chars=args.max_instruction_chars, ssl_context=tls,
-                          inline=args.inline if args.inline is not None else args.runtime == "onnx")
+                          inline=args.inline)
     if not _is_loopback(args.host) and token is None:
         print(f"baku serve: warning: listening on {args.host} without a token; anyone who can reach this port "
               "can drive your robot's policy (use --token-file)", file=sys.stderr)

@@ -65,7 +65,8 @@ class PolicyServer:
     embed_fn: the text encoder (default MiniLM when the policy accepts new instructions).
     auth_backoff: seconds an address is locked out after its first wrong token (doubles per failure).
     ssl_context: serve TLS (``wss://``) with this server-side context.
-    inline: a request that finds the policy idle is computed on its decode worker (``BatchedPolicy.run_or_submit``).
+    inline: a request that finds the policy idle is computed on its decode worker (``BatchedPolicy.run_or_submit``);
+    None = on for an ONNX Runtime policy, off for torch (measured: docs/deploy.md#latency).
     """
 
     def __init__(self, policy: Policy, token: str | None = None, max_message_bytes: int | None = None,
@@ -74,7 +75,7 @@ class PolicyServer:
                  idle_timeout: float = 300.0, evict_idle_after: float = 30.0, instruction_cache: int = 32,
                  max_instruction_chars: int = 1000, embed_queue: int = 2,
                  embed_fn: Callable[[list[str]], np.ndarray] | None = None, auth_backoff: float = 0.25,
-                 ssl_context: ssl.SSLContext | None = None, inline: bool = True):
+                 ssl_context: ssl.SSLContext | None = None, inline: bool | None = None):
         if max_message_bytes is None:
             max_message_bytes = message_limit(policy.describe(), max_instruction_chars)
         if max_message_bytes < 1024:
@@ -92,7 +93,7 @@ class PolicyServer:
         self.sessions: dict[str, Session] = {}
         self.pending = 0  # connections that have not said hello yet
         self.batcher = BatchedPolicy(policy, max_sessions=max_clients, max_batch=max_batch, precision=precision,
-                                     inline=inline)
+                                     inline=inline if inline is not None else policy.runtime == "onnx")
         self._decode_pool = ThreadPoolExecutor(max(1, decode_threads), thread_name_prefix="baku-decode")
         model = policy.model
         known = {s: model.instr_emb[i].detach().cpu().numpy() for i, s in enumerate(policy.spec.instructions)} \
