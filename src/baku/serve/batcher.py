@@ -92,13 +92,18 @@ class BatchedPolicy:
         float32[D] of ``obs["instruction"]`` (the server always passes it).
         The future resolves to (action float32[A], chunk float32[q, A] or None, start time, batch size,
         whether it ran inline)."""
-        fut: Future = Future()
+        item = self._item(slot, obs, return_chunk, embedding)
+        with self._wake:
+            self._queue.append(item)
+            self._wake.notify()
+        return item[3]
+
+    @staticmethod
+    def _item(slot: int, obs: dict, return_chunk: bool, embedding: np.ndarray | None) -> tuple:
+        """A queue entry (slot, obs carrying its embedding, return_chunk, future)."""
         if embedding is not None:
             obs = {**obs, "_embedding": np.asarray(embedding, np.float32)}
-        with self._wake:
-            self._queue.append((slot, obs, return_chunk, fut))
-            self._wake.notify()
-        return fut
+        return slot, obs, return_chunk, Future()
 
     def run_or_submit(self, slot: int, obs: dict, return_chunk: bool = False,
                       embedding: np.ndarray | None = None) -> Future:
@@ -107,10 +112,8 @@ class BatchedPolicy:
         event loop: it may take a forward pass's time."""
         if not self.inline:
             return self.submit(slot, obs, return_chunk, embedding)
-        fut: Future = Future()
-        if embedding is not None:
-            obs = {**obs, "_embedding": np.asarray(embedding, np.float32)}
-        item = (slot, obs, return_chunk, fut)
+        item = self._item(slot, obs, return_chunk, embedding)
+        fut = item[3]
         with self._wake:
             if self._queue or self._busy or self._stop:
                 self._queue.append(item)

@@ -302,8 +302,8 @@ class PolicyServer:
         if "instruction" not in obs:
             raise P.ProtocolError("bad_observation", "key 'instruction' is missing (this policy is conditioned on "
                                                      "language)")
-        text = obs["instruction"] = self.instructions.check(obs["instruction"])
-        return text
+        obs["instruction"] = self.instructions.check(obs["instruction"])
+        return obs["instruction"]
 
     async def _instruction(self, obs: dict) -> np.ndarray | None:
         """The embedding of a language policy's instruction: from the table at once, or awaited from the
