@@ -243,14 +243,23 @@ def training_curve(log_jsonl: str | os.PathLike, path: str | os.PathLike) -> str
     return _save(fig, path)
 
 
+def minutes_at(rows: list[dict]):
+    """``minutes(step) -> float`` from the training clock (``train_s``) of a run's log rows, linear between
+    logged steps; None when the log has no clock (a run from before the clock was logged)."""
+    clock = sorted((r["step"], r["train_s"]) for r in rows if "train_s" in r and "step" in r)
+    if not clock:
+        return None
+    steps, secs = np.array([c[0] for c in clock], float), np.array([c[1] for c in clock], float)
+    return lambda step: float(np.interp(step, steps, secs)) / 60
+
+
 def success_points(rows: list[dict]) -> dict[str, list[tuple[float, float]]]:
     """{eval key: [(training minutes, success)]} from log rows; {} without training clock or evaluations."""
-    clock = sorted((r["step"], r["train_s"]) for r in rows if "train_s" in r and "step" in r)
+    minutes = minutes_at(rows)
     evals = [r for r in rows if "eval_success" in r and "step" in r]
-    if not clock or not evals:
+    if minutes is None or not evals:
         return {}
-    steps, secs = np.array([c[0] for c in clock], float), np.array([c[1] for c in clock], float)
-    return {key: sorted((float(np.interp(r["step"], steps, secs)) / 60, float(r[key])) for r in evals if key in r)
+    return {key: sorted((minutes(r["step"]), float(r[key])) for r in evals if key in r)
             for key in ("eval_success", "eval_success_any", "eval_success_last")}
 
 
@@ -261,20 +270,33 @@ def success_curve(log_jsonl: str | os.PathLike, path: str | os.PathLike) -> str 
     every training row and continued across resumes) at that step gives the minute, so a user sees
     when more training stops paying.
     """
+    rows = [json.loads(line) for line in Path(log_jsonl).read_text().splitlines() if line.strip()]
+    return plot_success(success_points(rows), path)
+
+
+def plot_success(curves: dict[str, list[tuple[float, float]]], path: str | os.PathLike,
+                 bands: dict[str, list[tuple[float, float]]] | None = None) -> str | None:
+    """Plot ``{eval_success | eval_success_any | eval_success_last: [(minutes, success)]}`` (None when
+    empty); ``bands`` gives the same keys' 95% intervals as [(low, high)], one per point, drawn as whiskers."""
+    if not any(curves.values()):
+        return None
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in Path(log_jsonl).read_text().splitlines() if line.strip()]
-    curves = success_points(rows)
-    if not curves:
-        return None
     fig, ax = plt.subplots(figsize=(6, 3.8))
     for key, style, label in (("eval_success", "o-", "success"), ("eval_success_any", "s--", "success (any)"),
                               ("eval_success_last", "^--", "success (last)")):
-        if curves.get(key):
-            ax.plot(*zip(*curves[key]), style, label=label)
+        pts = curves.get(key)
+        if not pts:
+            continue
+        line, = ax.plot(*zip(*pts), style, label=label)
+        if bands and bands.get(key):
+            x, y = zip(*pts)
+            lo, hi = zip(*bands[key])
+            ax.errorbar(x, y, yerr=[np.subtract(y, lo), np.subtract(hi, y)], fmt="none", capsize=3,
+                        color=line.get_color())
     ax.set_xlabel("training minutes")
     ax.set_ylabel("evaluation success")
     ax.set_ylim(0, 1.05)
