@@ -67,8 +67,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     from baku.eval.report import plot_success
+    from baku.train.logger import read_log
 
-    rows = [json.loads(x) for x in Path(a.log).read_text().splitlines() if x.strip()]
+    rows = read_log(a.log)
     pts = curve(rows, [eval_point(json.loads(Path(f).read_text()), f) for f in a.evals])
     keys = {"any": "eval_success_any", "last": "eval_success_last"}
     lines = {keys[r]: [(p["train_min"], p["rules"][r]["rate"]) for p in pts if r in p["rules"]] for r in RULES}

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from baku.train.logger import read_log
+
 
 class VideoWriter:
     """Writes one MP4 per episode from uint8[H, W, 3] frames, upscaled for viewing."""
@@ -220,7 +222,7 @@ def training_curve(log_jsonl: str | os.PathLike, path: str | os.PathLike) -> str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in Path(log_jsonl).read_text().splitlines() if line.strip()]
+    rows = read_log(log_jsonl)
     rows = [r for r in rows if "step" in r]
     if not rows:
         return None
@@ -270,7 +272,7 @@ def success_curve(log_jsonl: str | os.PathLike, path: str | os.PathLike) -> str 
     every training row and continued across resumes) at that step gives the minute, so a user sees
     when more training stops paying.
     """
-    rows = [json.loads(line) for line in Path(log_jsonl).read_text().splitlines() if line.strip()]
+    rows = read_log(log_jsonl)
     return plot_success(success_points(rows), path)
 
 

@@ -42,6 +42,11 @@ class RunLogger:
                 self.tb.close()
 
 
+def read_log(log_jsonl) -> list[dict]:
+    """Every row of a run's ``log.jsonl``, in order (blank lines skipped)."""
+    return [json.loads(line) for line in Path(log_jsonl).read_text().splitlines() if line.strip()]
+
+
 def last_logged(log_jsonl, key: str, default: float = 0.0) -> float:
     """The latest value of ``key`` in a run's ``log.jsonl`` (``default`` if never logged or no file)."""
     path = Path(log_jsonl)
