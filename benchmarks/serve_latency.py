@@ -129,7 +129,7 @@ def main() -> int:
     ap.add_argument("--images", default="raw,jpeg", help="frame encodings to run (raw, jpeg)")
     ap.add_argument("--solo-threads", default="auto",
                     help="onnx: the server's --solo-threads values, comma-separated (auto = its default)")
-    ap.add_argument("--inline", default="on",
+    ap.add_argument("--inline", default="off",
                     help="the server's --inline / --no-inline, comma-separated (on,off: one server each, interleaved)")
     ap.add_argument("--out", default="benchmarks/results/serve_latency.json")
     args = ap.parse_args()

@@ -120,21 +120,17 @@ def test_inline_off_hands_every_request_over(checkpoint):
         bp.shutdown()
 
 
-def test_server_default_is_inline_for_onnx_only(checkpoint):
-    """PolicyServer(inline=None): on for an ONNX Runtime policy, off for torch (where it measured slower)."""
+def test_server_default_hands_every_request_over_on_both_runtimes(checkpoint):
+    """PolicyServer's default is the hand-over (inline off) for torch and ONNX Runtime alike; --inline opts in."""
     from baku.policy import Policy
     from baku.serve.server import PolicyServer
 
     pol = Policy.from_checkpoint(checkpoint, allow_new_instructions=False)
-    for given, want in ((None, False), (True, True), (False, False)):
-        srv = PolicyServer(pol, inline=given)
-        try:
-            assert srv.batcher.inline is want, given
-        finally:
-            srv.close()
-    pol.runtime = "onnx"  # what an exported policy reports; the resolution reads only this
-    srv = PolicyServer(pol)
-    try:
-        assert srv.batcher.inline is True
-    finally:
-        srv.close()
+    for runtime in ("torch", "onnx"):
+        pol.runtime = runtime  # what an exported policy reports; the old default read only this
+        for kwargs, want in (({}, False), ({"inline": True}, True), ({"inline": False}, False)):
+            srv = PolicyServer(pol, **kwargs)
+            try:
+                assert srv.batcher.inline is want, (runtime, kwargs)
+            finally:
+                srv.close()

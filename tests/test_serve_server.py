@@ -31,7 +31,7 @@ def server(checkpoint):
     from baku.serve.process import ServerProcess
 
     # 64 KiB limit: a valid request is ~7 KiB, so "oversized" is cheap to produce.
-    # --inline (the onnx default; torch's is off): every test below also runs the lone-request inline path.
+    # --inline (opt-in): every test below also runs the lone-request inline path.
     with ServerProcess(checkpoint, "--token", TOKEN, "--no-new-instructions", "--max-message-mb", "0.0625",
                        "--inline") as srv:
         yield srv

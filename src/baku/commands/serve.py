@@ -52,10 +52,10 @@ def add_parser(sub) -> None:
                    help="--runtime onnx: run a lone robot's request (a batch of one) on a second ONNX Runtime "
                         "session with N threads, batches of several on --threads (default 0 = off; on 2 cores 1 "
                         "cut a small model's 1-robot p99 and raised a large one's, docs/deploy.md#latency)")
-    p.add_argument("--inline", action=argparse.BooleanOptionalAction, default=None,
+    p.add_argument("--inline", action=argparse.BooleanOptionalAction, default=False,
                    help="compute a request that finds the policy idle on the thread that decoded it, skipping "
-                        "the hand-over to the inference thread (default: on with --runtime onnx, where it cut the "
-                        "1-robot p99, off with torch, where it did not; docs/deploy.md#latency)")
+                        "the hand-over to the inference thread (default off: with --runtime onnx it cut a lone "
+                        "robot's p99 by 1-2 ms but raised its median by ~5 ms; docs/deploy.md#latency)")
     p.add_argument("--max-batch", type=int, default=32,
                    help="requests of different robots run together in one forward pass (1 = no batching)")
     p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",

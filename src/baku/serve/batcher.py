@@ -7,10 +7,10 @@ the two). The single inference thread takes *everything* queued when it becomes 
 calls ``policy.act(stacked_obs, env_ids=slots)`` once: with N robots the server does one
 batched forward instead of N sequential ones, which cuts the per-call overhead (kernel
 launches, Python, small-GEMM inefficiency) that dominates small models. A lone robot
-never waits for company: a request starts as soon as the thread is idle. With ``inline`` (the
-default) such a request does not even change threads: ``run_or_submit``, called by the server's decode
-worker, runs it right there when nothing is queued or running, which saves the hand-over to the
-inference thread and back (a wake-up of each; the 1-robot tail is where it shows). Requests that
+never waits for company: a request starts as soon as the thread is idle. With ``inline`` (opt-in: off by
+default, since it measured a worse median for a slightly better tail) such a request does not even change
+threads: ``run_or_submit``, called by the server's decode worker, runs it right there when nothing is
+queued or running, which saves the hand-over to the inference thread and back (a wake-up of each; the 1-robot tail is where it shows). Requests that
 arrive meanwhile queue and run together on the inference thread once it is done, as before.
 
 Two guarantees the server relies on:
@@ -47,7 +47,7 @@ class BatchedPolicy:
     inline: ``run_or_submit`` runs a request that finds the policy idle on the caller's thread."""
 
     def __init__(self, policy: Policy, max_sessions: int = 64, max_batch: int = 32, precision: str = "fp32",
-                 inline: bool = True):
+                 inline: bool = False):
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision {precision!r} is not fp32 or bf16")
         self.policy, self.max_batch, self.precision = policy, int(max_batch), precision

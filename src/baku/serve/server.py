@@ -66,7 +66,8 @@ class PolicyServer:
     auth_backoff: seconds an address is locked out after its first wrong token (doubles per failure).
     ssl_context: serve TLS (``wss://``) with this server-side context.
     inline: a request that finds the policy idle is computed on its decode worker (``BatchedPolicy.run_or_submit``);
-    None = on for an ONNX Runtime policy, off for torch (measured: docs/deploy.md#latency).
+    off by default: on a quiet 2-core host it cut a lone robot's p99 by 1-2 ms but raised its median by ~5 ms
+    with ONNX Runtime and did not help torch (docs/deploy.md#latency).
     """
 
     def __init__(self, policy: Policy, token: str | None = None, max_message_bytes: int | None = None,
@@ -75,7 +76,7 @@ class PolicyServer:
                  idle_timeout: float = 300.0, evict_idle_after: float = 30.0, instruction_cache: int = 32,
                  max_instruction_chars: int = 1000, embed_queue: int = 2,
                  embed_fn: Callable[[list[str]], np.ndarray] | None = None, auth_backoff: float = 0.25,
-                 ssl_context: ssl.SSLContext | None = None, inline: bool | None = None):
+                 ssl_context: ssl.SSLContext | None = None, inline: bool = False):
         if max_message_bytes is None:
             max_message_bytes = message_limit(policy.describe(), max_instruction_chars)
         if max_message_bytes < 1024:
@@ -93,7 +94,7 @@ class PolicyServer:
         self.sessions: dict[str, Session] = {}
         self.pending = 0  # connections that have not said hello yet
         self.batcher = BatchedPolicy(policy, max_sessions=max_clients, max_batch=max_batch, precision=precision,
-                                     inline=inline if inline is not None else policy.runtime == "onnx")
+                                     inline=bool(inline))
         self._decode_pool = ThreadPoolExecutor(max(1, decode_threads), thread_name_prefix="baku-decode")
         model = policy.model
         known = {s: model.instr_emb[i].detach().cpu().numpy() for i, s in enumerate(policy.spec.instructions)} \
