@@ -67,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
                          "protocol (50 fixed variations per task, as the authors' env)")
     ap.add_argument("--tail", type=int, default=5,
                     help="steps recorded after the expert's first success (baku collect --tail; 1000 = to the horizon)")
+    ap.add_argument("--after-success", choices=["expert", "hold"], default="expert",
+                    help="what the --tail steps record (baku collect --after-success)")
     ap.add_argument("--render", default="fast", choices=["fast", "default", "lowpoly"],
                     help="render setting of collection, hence of evaluation (baku.suites.render: fast, lowpoly, ...)")
     ap.add_argument("overrides", nargs="*", help="extra training overrides (section.key=value)")
@@ -90,11 +92,13 @@ def main(argv: list[str] | None = None) -> int:
               "machine": machine_info(), "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
     print(f"# {header['command']}\n# {header['machine']}", flush=True)
     suffix = ("" if a.starts == "random" else f"-{a.starts}") + ("" if a.tail == 5 else f"-tail{a.tail}") + \
+        ("" if a.after_success == "expert" else f"-{a.after_success}") + \
         ("" if a.render == "fast" else f"-{a.render}")
     data = work / f"data-{tasks.replace(',', '+')}-{a.demos}-{obs}{suffix}"
     t0 = time.perf_counter()
     col = collect(CollectConfig(tasks=tasks, demos=a.demos, image_size=84, out=str(data), workers=a.workers,
-                                images=obs == "pixels", starts=a.starts, tail=a.tail, render=a.render))
+                                images=obs == "pixels", starts=a.starts, tail=a.tail, render=a.render,
+                                after_success=a.after_success))
     t_collect = time.perf_counter() - t0
     run_name = f"{a.variant}-{tasks.replace(',', '+')}-{steps}{suffix}"
     over = [f"data.path={data}", f"train.steps={steps}", f"train.batch_size={a.batch_size}",
@@ -114,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     policy = Policy.from_checkpoint(run_dir)
     res = evaluate_policy(policy, EvalConfig(episodes=a.episodes, workers=a.workers, videos=0, success=a.success))
     out = {**header, "tasks": list(res["tasks"]), "demos_per_task": a.demos, "observation": obs, "steps": reached,
-           "steps_requested": steps, "time_limit_min": a.minutes, "starts": a.starts, "tail": a.tail, "render": a.render,
+           "steps_requested": steps, "time_limit_min": a.minutes, "starts": a.starts, "tail": a.tail, "after_success": a.after_success, "render": a.render,
            "seen_starts": seen_starts(EpisodeStore(data).episodes, res),
            "batch_size": a.batch_size, "collect_s": t_collect, "train_s": t_train,
            "train_clock_s": clock_s, "eval_s": res["timing"]["wall_s"],

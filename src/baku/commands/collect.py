@@ -31,6 +31,10 @@ def add_parser(sub) -> None:
                         "untouched); default: MuJoCo's visuals. Evaluation uses the same setting as the dataset")
     p.add_argument("--camera", default=None, help="override the per-task camera (corner/corner3) for every task")
     p.add_argument("--tail", type=int, default=5, help="steps recorded after the first success")
+    p.add_argument("--after-success", choices=["expert", "hold"], default="expert",
+                   help="what the --tail steps record: the expert's actions, or the suite's hold action (Meta-World: "
+                        "the hand kept still, gripper unchanged; several scripted experts push on past the goal "
+                        "and lose the success by the horizon, docs/metaworld.md)")
     p.add_argument("--starts", choices=START_PROTOCOLS, default=None,
                    help="Meta-World start states: random = fresh object/goal positions per seed (default); benchmark "
                         "= Meta-World's MT protocol, 50 fixed variations per task, one drawn per seed (as the "
@@ -49,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     dmc = args.suite == "dmc"  # state only unless asked otherwise: DMC policies run on states
     cfg = CollectConfig(suite=args.suite, tasks=args.tasks, demos=args.demos or (500 if dmc else 35),
                         image_size=args.image_size, out=args.out, workers=args.workers, render=args.render,
-                        camera=args.camera, tail=args.tail, images=not (args.no_images or dmc),
+                        camera=args.camera, tail=args.tail, after_success=args.after_success,
+                        images=not (args.no_images or dmc),
                         experts=args.experts if dmc else "", starts=args.starts)
     try:
         summary = collect(cfg, progress=not args.no_progress)

@@ -80,6 +80,11 @@ class SuiteEnv(abc.ABC):
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action float32[A] for the current state."""
 
+    def hold_action(self, last: np.ndarray) -> np.ndarray:
+        """float32[A]: the action that keeps the scene as it is, given the expert's last action float32[A]
+        (what ``baku collect --after-success hold`` records after the first success)."""
+        raise SuiteError(f"{type(self).__name__} has no hold action: collect with --after-success expert")
+
     def close(self) -> None:
         pass
 

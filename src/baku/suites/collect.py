@@ -3,7 +3,9 @@
 Each task's demonstrations come from consecutive demonstration seeds 0, 1, 2, ... (the
 seed fixes the initial object/goal positions). An episode runs the expert until the
 suite reports success (plus ``tail`` more steps, so the policy also sees what to do once
-the task is done), within the task's evaluation horizon; failed attempts are dropped and
+the task is done: the expert's own actions, or with ``after_success="hold"`` the suite's hold
+action, since several Meta-World experts push on past the goal and lose the success by the
+horizon), within the task's evaluation horizon; failed attempts are dropped and
 counted, and the expert's success rate per task is stored in the dataset metadata.
 
 Resuming: the dataset is built in ``<out>.partial``; a re-run with the same arguments
@@ -29,9 +31,10 @@ import numpy as np
 
 from baku.data.store import DatasetWriter, Episode
 from baku.suites import get_suite
-from baku.suites.base import SuiteError, demo_seed
+from baku.suites.base import SuiteEnv, SuiteError, demo_seed
 
-SETTINGS_KEYS = ("suite", "render", "image_size", "camera_override", "tail", "images", "starts")
+SETTINGS_KEYS = ("suite", "render", "image_size", "camera_override", "tail", "after_success", "images", "starts")
+AFTER_SUCCESS = ("expert", "hold")
 
 
 @dataclass
@@ -49,6 +52,9 @@ class CollectConfig:
     """Override the per-task camera for every task (None = the suite's choice per task)."""
     tail: int = 5
     """Steps recorded after the first success."""
+    after_success: str = "expert"
+    """What those steps record: ``expert`` (the scripted expert's actions) or ``hold`` (the suite's
+    ``hold_action``: on Meta-World the hand kept still with its gripper command)."""
     max_attempts: int = 0
     """Give up on a task after this many attempts (0 = 3 x demos + 10)."""
     images: bool = True
@@ -60,16 +66,20 @@ class CollectConfig:
     """Folder of trained RL experts (``baku experts dmc --out``) for suites without scripted ones (DMC)."""
 
 
-def _run_episode(env, seed: int, horizon: int, tail: int, full: bool = False) -> tuple[Episode | None, int]:
+def _run_episode(env, seed: int, horizon: int, tail: int, full: bool = False,
+                 hold: bool = False) -> tuple[Episode | None, int]:
     """Roll out the expert from ``seed``; returns (episode or None if it failed, steps).
+
+    ``hold``: every step after the first success applies (and records) ``env.hold_action`` of the
+    expert's action at that success instead of asking the expert.
 
     ``full`` (RL experts of return-scored suites, DMC): no success rule; the whole horizon is recorded and
     kept, with the rewards, the return and the task's true state / action widths in the episode's meta."""
     obs = env.reset(seed)
     frames, proprio, state, actions, rewards = [], [], [], [], []
-    success_at = -1
+    success_at, held = -1, None
     for t in range(horizon):
-        a = env.expert_action()
+        a = env.expert_action() if held is None else held
         frames.append(obs["images"])
         proprio.append(obs["proprio"])
         state.append(obs["state"])
@@ -78,6 +88,8 @@ def _run_episode(env, seed: int, horizon: int, tail: int, full: bool = False) ->
         rewards.append(float(info.get("reward", 0.0)))
         if ok and success_at < 0:
             success_at = t
+            if hold:
+                held = np.asarray(env.hold_action(a), np.float32)
         if not full and success_at >= 0 and t >= success_at + tail:
             break
     steps = len(actions)
@@ -124,7 +136,8 @@ def _work(cfg: CollectConfig, job: dict, emit) -> None:
         got, seed = 0, job["start"]
         while got < job["need"] and seed < job["max_attempts"]:
             t0 = time.perf_counter()
-            ep, steps = _run_episode(env, demo_seed(seed), job["horizon"], cfg.tail, full=full)
+            ep, steps = _run_episode(env, demo_seed(seed), job["horizon"], cfg.tail, full=full,
+                                     hold=cfg.after_success == "hold")
             emit("ep" if ep is not None else "fail",
                  {"task": job["task"], "seed": seed, "steps": steps, "secs": time.perf_counter() - t0, "episode": ep})
             got += ep is not None
@@ -158,6 +171,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     cfg.tasks = suite.resolve_tasks(cfg.tasks)
     if cfg.demos < 1:
         raise SuiteError("--demos must be >= 1")
+    if cfg.after_success not in AFTER_SUCCESS:
+        raise SuiteError(f"--after-success {cfg.after_success!r}: choose one of {', '.join(AFTER_SUCCESS)}")
     if not cfg.out:
         raise SuiteError("an output path (--out) is required")
     cfg.starts = suite.start_protocol(cfg.starts)
@@ -165,13 +180,16 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     probe = suite.make_env(cfg.tasks[0], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera,
                            images=cfg.images, **suite.start_kwargs(cfg.starts))
     probe.close()
+    if cfg.after_success == "hold" and type(probe).hold_action is SuiteEnv.hold_action:
+        raise SuiteError(f"--after-success hold: the {cfg.suite} suite has no hold action; use expert")
     if getattr(suite, "rl_experts", False):  # every task's expert must exist before anything is written
         from baku.experts.train import load_expert
 
         for t in cfg.tasks:
             load_expert(cfg.experts or "experts/dmc", t)
     settings = {"suite": cfg.suite, "render": cfg.render, "image_size": cfg.image_size,
-                "camera_override": cfg.camera, "tail": cfg.tail, "images": cfg.images}
+                "camera_override": cfg.camera, "tail": cfg.tail, "after_success": cfg.after_success,
+                "images": cfg.images}
     if cfg.starts:
         settings["starts"] = cfg.starts
     info = {**settings, "fps": suite.fps, "action_meaning": suite.action_meaning,
@@ -186,6 +204,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     before = dict(old)
     if old and cfg.starts:  # collected before start protocols were recorded: the suite's default (random)
         before.setdefault("starts", suite.start_protocol(None))
+    if old:  # collected before the tail's actions were recorded: the expert's
+        before.setdefault("after_success", "expert")
     clash = {k: (before[k], settings.get(k)) for k in SETTINGS_KEYS if k in before and before[k] != settings.get(k)}
     if clash:
         raise SuiteError(f"{cfg.out} was collected with different settings "

@@ -189,6 +189,11 @@ class MetaWorldEnv(SuiteEnv):
             a = self._expert.get_action(self._obs)
         return np.clip(np.asarray(a, dtype=np.float32), -1.0, 1.0)
 
+    def hold_action(self, last: np.ndarray) -> np.ndarray:
+        # A zero [dx, dy, dz] keeps the mocap hand where it is; the gripper command is kept, so a grasped
+        # object stays grasped and an open hand stays open.
+        return np.array([0.0, 0.0, 0.0, float(np.asarray(last).reshape(-1)[3])], np.float32)
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
