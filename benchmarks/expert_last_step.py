@@ -33,17 +33,12 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 def rollout(env, seed: int, horizon: int, hold: bool) -> tuple[bool, bool, int]:
     """(succeeded at any step, successful at the last step, first success step or -1)."""
-    import numpy as np
+    from baku.suites.collect import expert_steps
 
-    env.reset(seed)
-    first, held, ok = -1, None, False
-    for t in range(horizon):
-        a = env.expert_action() if held is None else held
-        _, ok, _ = env.step(a)
+    first, ok = -1, False
+    for t, _, _, ok, _ in expert_steps(env, seed, horizon, hold=hold):
         if ok and first < 0:
             first = t
-            if hold:
-                held = np.asarray(env.hold_action(a), np.float32)
     return first >= 0, bool(ok), first
 
 

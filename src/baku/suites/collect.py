@@ -66,30 +66,39 @@ class CollectConfig:
     """Folder of trained RL experts (``baku experts dmc --out``) for suites without scripted ones (DMC)."""
 
 
+def expert_steps(env, seed: int, horizon: int, hold: bool = False):
+    """The expert's rollout from ``seed``: yields (t, obs, action float32[A], success, info) per step, ``obs``
+    being the observation the action was chosen on. Stop iterating to end it early.
+
+    ``hold``: every step after the first success applies ``env.hold_action`` of the expert's action at that
+    success instead of asking the expert."""
+    obs = env.reset(seed)
+    held = None
+    for t in range(horizon):
+        a = env.expert_action() if held is None else held
+        nxt, ok, info = env.step(a)
+        yield t, obs, a, ok, info
+        if ok and hold and held is None:
+            held = np.asarray(env.hold_action(a), np.float32)
+        obs = nxt
+
+
 def _run_episode(env, seed: int, horizon: int, tail: int, full: bool = False,
                  hold: bool = False) -> tuple[Episode | None, int]:
-    """Roll out the expert from ``seed``; returns (episode or None if it failed, steps).
-
-    ``hold``: every step after the first success applies (and records) ``env.hold_action`` of the
-    expert's action at that success instead of asking the expert.
+    """Roll out the expert from ``seed`` (``expert_steps``); returns (episode or None if it failed, steps).
 
     ``full`` (RL experts of return-scored suites, DMC): no success rule; the whole horizon is recorded and
     kept, with the rewards, the return and the task's true state / action widths in the episode's meta."""
-    obs = env.reset(seed)
     frames, proprio, state, actions, rewards = [], [], [], [], []
-    success_at, held = -1, None
-    for t in range(horizon):
-        a = env.expert_action() if held is None else held
+    success_at = -1
+    for t, obs, a, ok, info in expert_steps(env, seed, horizon, hold):
         frames.append(obs["images"])
         proprio.append(obs["proprio"])
         state.append(obs["state"])
         actions.append(a)
-        obs, ok, info = env.step(a)
         rewards.append(float(info.get("reward", 0.0)))
         if ok and success_at < 0:
             success_at = t
-            if hold:
-                held = np.asarray(env.hold_action(a), np.float32)
         if not full and success_at >= 0 and t >= success_at + tail:
             break
     steps = len(actions)
