@@ -65,10 +65,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--starts", choices=START_PROTOCOLS, default="random",
                     help="Meta-World start states (baku.suites.metaworld): random, or benchmark = Meta-World's MT "
                          "protocol (50 fixed variations per task, as the authors' env)")
-    ap.add_argument("--tail", type=int, default=5,
-                    help="steps recorded after the expert's first success (baku collect --tail; 1000 = to the horizon)")
-    ap.add_argument("--after-success", choices=["expert", "hold"], default="expert",
-                    help="what the --tail steps record (baku collect --after-success)")
+    ap.add_argument("--tail", type=int, default=None,
+                    help="steps recorded after the expert's first success (baku collect --tail; default: the "
+                         "suite's, 25; 1000 = to the horizon)")
+    ap.add_argument("--after-success", choices=["expert", "hold"], default=None,
+                    help="what the --tail steps record (baku collect --after-success; default: the suite's, hold)")
     ap.add_argument("--render", default="fast", choices=["fast", "default", "lowpoly"],
                     help="render setting of collection, hence of evaluation (baku.suites.render: fast, lowpoly, ...)")
     ap.add_argument("overrides", nargs="*", help="extra training overrides (section.key=value)")
@@ -85,6 +86,11 @@ def main(argv: list[str] | None = None) -> int:
     from baku.train.loop import train
 
     v = VARIANTS[a.variant]
+    from baku.suites import get_suite
+
+    suite = get_suite("metaworld")
+    a.tail = suite.collect_tail if a.tail is None else a.tail
+    a.after_success = a.after_success or suite.collect_after_success
     tasks, steps, obs = a.tasks or v["tasks"], a.steps or v["steps"], v["obs"]
     work = Path(a.work)
     before = load_info()

@@ -222,8 +222,9 @@ def collect_config(dc: DemoConfig, data: Path):
     """The demonstrations the demo collects: its tasks, count, image size, render setting and starts."""
     from baku.suites.collect import CollectConfig
 
+    # The tail the demo's budget and success were measured with (docs/results.md), not the suite's newer default.
     return CollectConfig(suite="metaworld", tasks=dc.tasks, demos=dc.demos, image_size=dc.image_size, out=str(data),
-                         workers=dc.workers, render=dc.render, starts=dc.starts)
+                         workers=dc.workers, render=dc.render, starts=dc.starts, tail=5, after_success="expert")
 
 
 def plan_training(dc: DemoConfig, out: Path, elapsed_s: float, tasks: list[str], collect_rate: float) -> dict:

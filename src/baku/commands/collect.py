@@ -30,11 +30,14 @@ def add_parser(sub) -> None:
                         "drawn at about a tenth of their triangles (~2x faster again on Meta-World, physics "
                         "untouched); default: MuJoCo's visuals. Evaluation uses the same setting as the dataset")
     p.add_argument("--camera", default=None, help="override the per-task camera (corner/corner3) for every task")
-    p.add_argument("--tail", type=int, default=5, help="steps recorded after the first success")
-    p.add_argument("--after-success", choices=["expert", "hold"], default="expert",
+    p.add_argument("--tail", type=int, default=None,
+                   help="steps recorded after the first success (default: the suite's, Meta-World 25, DMC 5; a "
+                        "dataset being resumed keeps its own)")
+    p.add_argument("--after-success", choices=["expert", "hold"], default=None,
                    help="what the --tail steps record: the expert's actions, or the suite's hold action (Meta-World: "
                         "the hand kept still, gripper unchanged; several scripted experts push on past the goal "
-                        "and lose the success by the horizon, docs/metaworld.md)")
+                        "and lose the success by the horizon, docs/metaworld.md). Default: the suite's (Meta-World "
+                        "hold, DMC expert); a dataset being resumed keeps its own")
     p.add_argument("--starts", choices=START_PROTOCOLS, default=None,
                    help="Meta-World start states: random = fresh object/goal positions per seed (default); benchmark "
                         "= Meta-World's MT protocol, 50 fixed variations per task, one drawn per seed (as the "

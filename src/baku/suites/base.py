@@ -104,6 +104,11 @@ class Suite(abc.ABC):
     """At most this many live envs in one process (None: no limit). robosuite (LIBERO) keeps one
     render context per process; a second one in the same process failed on our machines."""
 
+    collect_tail: int = 5
+    """``baku collect --tail`` when none is given: steps recorded after the expert's first success."""
+    collect_after_success: str = "expert"
+    """``baku collect --after-success`` when none is given: ``expert`` or ``hold`` (needs ``SuiteEnv.hold_action``)."""
+
     start_protocols: tuple[str, ...] = ()
     """Start-state protocols ``make_env(starts=...)`` accepts (Meta-World: random / benchmark); () = none."""
 

@@ -20,11 +20,13 @@ worker rarely helps (Mesa llvmpipe already uses both cores): measure with ``--wo
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
 import queue
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,6 +37,8 @@ from baku.suites.base import SuiteEnv, SuiteError, demo_seed
 
 SETTINGS_KEYS = ("suite", "render", "image_size", "camera_override", "tail", "after_success", "images", "starts")
 AFTER_SUCCESS = ("expert", "hold")
+# What a dataset written before a setting was recorded was collected with (the defaults of that time).
+UNRECORDED = {"tail": 5, "after_success": "expert"}
 
 
 @dataclass
@@ -50,11 +54,12 @@ class CollectConfig:
     render: str = "fast"
     camera: str | None = None
     """Override the per-task camera for every task (None = the suite's choice per task)."""
-    tail: int = 5
-    """Steps recorded after the first success."""
-    after_success: str = "expert"
+    tail: int | None = None
+    """Steps recorded after the first success (None: a resumed dataset's own, else ``Suite.collect_tail``)."""
+    after_success: str | None = None
     """What those steps record: ``expert`` (the scripted expert's actions) or ``hold`` (the suite's
-    ``hold_action``: on Meta-World the hand kept still with its gripper command)."""
+    ``hold_action``: on Meta-World the hand kept still with its gripper command). None: a resumed dataset's own,
+    else ``Suite.collect_after_success``."""
     max_attempts: int = 0
     """Give up on a task after this many attempts (0 = 3 x demos + 10)."""
     images: bool = True
@@ -116,6 +121,29 @@ def _run_episode(env, seed: int, horizon: int, tail: int, full: bool = False,
                  state=np.stack(state), task=env.task.name, meta=meta,
                  rewards=np.asarray(rewards, np.float32)[:, None] if full else None)
     return ep, steps
+
+
+def recorded_settings(out: str) -> dict[str, Any]:
+    """The collection settings recorded in the dataset at ``out`` (or its ``.partial``), {} if there is none."""
+    for root in (Path(out), Path(out).with_name(Path(out).name + ".partial")):
+        meta = root / "meta.json"
+        if meta.exists():
+            try:
+                return dict(json.loads(meta.read_text()).get("info", {}))
+            except (OSError, ValueError) as e:
+                raise SuiteError(f"{meta}: unreadable dataset metadata ({e}); use another --out") from None
+    return {}
+
+
+def resolve_tail(cfg: CollectConfig, suite) -> None:
+    """Fill ``cfg.tail`` / ``cfg.after_success`` left None: what a dataset being resumed was collected with
+    (so that re-running the same command continues it across a change of default), else the suite's default."""
+    recorded = recorded_settings(cfg.out) if cfg.out else {}
+    if cfg.tail is None:
+        cfg.tail = int(recorded.get("tail", UNRECORDED["tail"])) if recorded else suite.collect_tail
+    if cfg.after_success is None:
+        cfg.after_success = (recorded.get("after_success", UNRECORDED["after_success"]) if recorded
+                             else suite.collect_after_success)
 
 
 def _task_jobs(cfg: CollectConfig, suite, existing: list[dict]) -> list[dict]:
@@ -180,6 +208,9 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     cfg.tasks = suite.resolve_tasks(cfg.tasks)
     if cfg.demos < 1:
         raise SuiteError("--demos must be >= 1")
+    resolve_tail(cfg, suite)
+    if cfg.tail < 0:
+        raise SuiteError(f"--tail {cfg.tail}: must be >= 0")
     if cfg.after_success not in AFTER_SUCCESS:
         raise SuiteError(f"--after-success {cfg.after_success!r}: choose one of {', '.join(AFTER_SUCCESS)}")
     if not cfg.out:
@@ -214,7 +245,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     if old and cfg.starts:  # collected before start protocols were recorded: the suite's default (random)
         before.setdefault("starts", suite.start_protocol(None))
     if old:  # collected before the tail's actions were recorded: the expert's
-        before.setdefault("after_success", "expert")
+        before.setdefault("after_success", UNRECORDED["after_success"])
     clash = {k: (before[k], settings.get(k)) for k in SETTINGS_KEYS if k in before and before[k] != settings.get(k)}
     if clash:
         raise SuiteError(f"{cfg.out} was collected with different settings "

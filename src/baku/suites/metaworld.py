@@ -209,6 +209,11 @@ class MetaWorldSuite(Suite):
     action_meaning = ["dx", "dy", "dz", "gripper"]
     fps = 80.0  # MuJoCo timestep 2.5 ms x frame_skip 5
     start_protocols = START_PROTOCOLS
+    # Several scripted experts push on past the goal and lose the success by the horizon (253 of 360 paper-task
+    # episodes succeed at their last step, 330 held still: benchmarks/expert_last_step.py), and policies learn
+    # it from their tails. 25 held-still steps: docs/metaworld.md, "What the demonstrations record".
+    collect_tail = 25
+    collect_after_success = "hold"
 
     def __init__(self):
         check_table()
