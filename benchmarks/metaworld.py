@@ -67,7 +67,8 @@ def main(argv: list[str] | None = None) -> int:
                          "protocol (50 fixed variations per task, as the authors' env)")
     ap.add_argument("--tail", type=int, default=None,
                     help="steps recorded after the expert's first success (baku collect --tail; default: the "
-                         "suite's, 25; 1000 = to the horizon)")
+                         "suite's, 25; 1000 = to the horizon). Results from before 2026-12-24 without --tail ran "
+                         "5 of the expert's: their JSON records tail and after_success")
     ap.add_argument("--after-success", choices=["expert", "hold"], default=None,
                     help="what the --tail steps record (baku collect --after-success; default: the suite's, hold)")
     ap.add_argument("--render", default="fast", choices=["fast", "default", "lowpoly"],
