@@ -42,3 +42,12 @@ def test_render_setting_reaches_collection(monkeypatch, tmp_path):
     assert collect_config(dc, tmp_path / "data").render == "fast"
     default = _parsed(monkeypatch, ["--out", str(tmp_path)])
     assert collect_config(default, tmp_path / "data").render == "lowpoly"
+
+
+def test_tail_settings_reach_collection(monkeypatch, tmp_path):
+    dc = _parsed(monkeypatch, ["--tail", "25", "--after-success", "hold", "--out", str(tmp_path)])
+    c = collect_config(dc, tmp_path / "data")
+    assert (c.tail, c.after_success) == (25, "hold")
+    # Without the options the demo keeps the tail its budget and success were measured with, not the suite's.
+    default = collect_config(_parsed(monkeypatch, ["--out", str(tmp_path)]), tmp_path / "data")
+    assert (default.tail, default.after_success) == (5, "expert")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from baku.config import apply_overrides, preset, to_dict
-from baku.demo import _summary_md
+from baku.demo_report import summary_md
 
 
 def _summary(tmp_path, overrides: list[str], image_size: int, render: str) -> str:
@@ -16,7 +16,7 @@ def _summary(tmp_path, overrides: list[str], image_size: int, render: str) -> st
          "mean_success": 0.7, "tasks": ["reach-v3"], "demos_per_task": 7, "train_steps": 123, "batch_size": 16,
          "wall_s": 120.0, "files": {"config": str(tmp_path / "config.json"), "markdown": str(tmp_path / "results.md")}}
     results = {"episodes_per_task": 10, "suite": "metaworld", "image_size": image_size, "render": render}
-    return _summary_md(s, results)
+    return summary_md(s, results)
 
 
 def test_fp32_run_with_another_head_and_size_says_so(tmp_path):
@@ -54,22 +54,45 @@ def test_state_run_is_not_called_pixels(tmp_path):
 
 
 def test_start_protocol_and_shared_starts_are_reported(tmp_path):
-    from baku.demo import _starts_line
+    from baku.demo_report import starts_line
 
-    line = _starts_line({"starts": "benchmark", "seen_starts": {"seen": 37, "episodes": 100, "success_seen": 30,
+    line = starts_line({"starts": "benchmark", "seen_starts": {"seen": 37, "episodes": 100, "success_seen": 30,
                                                                 "success_unseen": 41, "per_task": {}}})
     assert "`benchmark`" in line and "37 of 100 evaluation episodes" in line
     assert "30 of them succeeded, and 41 of the other 63" in line
-    line = _starts_line({"starts": "random", "seen_starts": None})
+    line = starts_line({"starts": "random", "seen_starts": None})
     assert "`random`" in line and "no evaluation episode starts where a demonstration did" in line
-    assert "`random`" in _starts_line({})  # a summary written before protocols were recorded
+    assert "`random`" in starts_line({})  # a summary written before protocols were recorded
 
 
 def test_machine_and_training_speed_are_reported(tmp_path):
-    from baku.demo import _machine_line
+    from baku.demo_report import machine_line
 
-    line = _machine_line({"machine": "AMD EPYC, AVX2, no native bf16; 2 CPUs", "torch_threads": 2,
+    line = machine_line({"machine": "AMD EPYC, AVX2, no native bf16; 2 CPUs", "torch_threads": 2,
                           "train_samples_per_s": 86.7})
     assert line == "- machine: AMD EPYC, AVX2, no native bf16; 2 CPUs, 2 torch threads; training ran at 87 samples/s"
-    assert "samples/s" not in _machine_line({"machine": "x; 2 CPUs", "torch_threads": 1, "train_samples_per_s": None})
+    assert "samples/s" not in machine_line({"machine": "x; 2 CPUs", "torch_threads": 1, "train_samples_per_s": None})
     assert "- machine: not recorded" in _summary(tmp_path, ["train.precision=fp32"], 84, "fast")
+
+
+def test_demonstration_tail_is_reported_as_collected():
+    from baku.demo_report import tail_text
+
+    assert tail_text({"tail": 25, "after_success": "hold"}) == (
+        ", each ending with 25 steps of the hand held still after the expert's first success")
+    assert tail_text({"tail": 7, "after_success": "expert"}) == (
+        ", each ending 7 steps of the expert's own actions after its first success")
+    assert tail_text({}) == ""  # a summary written before the tail was kept says nothing rather than guess
+
+
+def test_summary_names_the_tail(tmp_path):
+    cfg = apply_overrides(preset("metaworld"), ["train.precision=fp32"])
+    (tmp_path / "config.json").write_text(json.dumps(to_dict(cfg)))
+    (tmp_path / "results.md").write_text("| task | rate |\n")
+    s = {"mean_ci95": [0.5, 0.9], "timings_s": {}, "success_rule": "any", "by_rule": {}, "mean_success": 0.7,
+         "tasks": ["reach-v3"], "demos_per_task": 7, "train_steps": 1, "batch_size": 16, "wall_s": 1.0,
+         "tail": 25, "after_success": "hold",
+         "files": {"config": str(tmp_path / "config.json"), "markdown": str(tmp_path / "results.md")}}
+    text = summary_md(s, {"episodes_per_task": 10, "suite": "metaworld", "image_size": 84, "render": "lowpoly"})
+    line = next(x for x in text.splitlines() if x.startswith("- demonstrations:"))
+    assert "7 per task" in line and "25 steps of the hand held still" in line and "expert's own" not in line

@@ -46,6 +46,12 @@ def add_parser(sub) -> None:
     p.add_argument("--starts", choices=START_PROTOCOLS, default=d.starts,
                    help="Meta-World start states: random = fresh object/goal positions per seed; benchmark = "
                         f"Meta-World's MT protocol, 50 fixed variations per task (default: {d.starts})")
+    p.add_argument("--tail", type=int, default=d.tail,
+                   help=f"frames kept after the expert's first success (default {d.tail}, what the demo was "
+                        "measured with; baku collect's Meta-World default is 25)")
+    p.add_argument("--after-success", choices=["expert", "hold"], default=d.after_success,
+                   help=f"what those frames record: the expert's own actions or the hand held still (default "
+                        f"{d.after_success}; see baku collect --help)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("overrides", nargs="*", help="extra training config overrides (section.key=value)")
     p.set_defaults(func=run)
@@ -61,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     dc = DemoConfig(out=args.out, tasks=args.tasks, demos=args.demos, steps=args.steps or 0, minutes=minutes,
                     batch_size=args.batch_size, image_size=args.image_size, render=args.render,
                     episodes=args.episodes, workers=args.workers, videos=args.videos, success=args.success,
-                    starts=args.starts,
+                    starts=args.starts, tail=args.tail, after_success=args.after_success,
                     overrides=tuple(args.overrides), progress=not args.no_progress)
     try:
         s = run_demo(dc)
