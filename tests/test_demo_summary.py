@@ -8,13 +8,14 @@ from baku.config import apply_overrides, preset, to_dict
 from baku.demo_report import summary_md
 
 
-def _summary(tmp_path, overrides: list[str], image_size: int, render: str) -> str:
+def _summary(tmp_path, overrides: list[str], image_size: int, render: str, **extra) -> str:
     cfg = apply_overrides(preset("metaworld"), overrides)
     (tmp_path / "config.json").write_text(json.dumps(to_dict(cfg)))
     (tmp_path / "results.md").write_text("| task | rate |\n")
     s = {"mean_ci95": [0.5, 0.9], "timings_s": {"train": 60.0}, "success_rule": "any", "by_rule": {},
          "mean_success": 0.7, "tasks": ["reach-v3"], "demos_per_task": 7, "train_steps": 123, "batch_size": 16,
-         "wall_s": 120.0, "files": {"config": str(tmp_path / "config.json"), "markdown": str(tmp_path / "results.md")}}
+         "wall_s": 120.0, "files": {"config": str(tmp_path / "config.json"), "markdown": str(tmp_path / "results.md")},
+         **extra}
     results = {"episodes_per_task": 10, "suite": "metaworld", "image_size": image_size, "render": render}
     return summary_md(s, results)
 
@@ -86,13 +87,6 @@ def test_demonstration_tail_is_reported_as_collected():
 
 
 def test_summary_names_the_tail(tmp_path):
-    cfg = apply_overrides(preset("metaworld"), ["train.precision=fp32"])
-    (tmp_path / "config.json").write_text(json.dumps(to_dict(cfg)))
-    (tmp_path / "results.md").write_text("| task | rate |\n")
-    s = {"mean_ci95": [0.5, 0.9], "timings_s": {}, "success_rule": "any", "by_rule": {}, "mean_success": 0.7,
-         "tasks": ["reach-v3"], "demos_per_task": 7, "train_steps": 1, "batch_size": 16, "wall_s": 1.0,
-         "tail": 25, "after_success": "hold",
-         "files": {"config": str(tmp_path / "config.json"), "markdown": str(tmp_path / "results.md")}}
-    text = summary_md(s, {"episodes_per_task": 10, "suite": "metaworld", "image_size": 84, "render": "lowpoly"})
+    text = _summary(tmp_path, ["train.precision=fp32"], 84, "lowpoly", tail=25, after_success="hold")
     line = next(x for x in text.splitlines() if x.startswith("- demonstrations:"))
     assert "7 per task" in line and "25 steps of the hand held still" in line and "expert's own" not in line
