@@ -12,23 +12,35 @@ def add_parser(sub) -> None:
     p = sub.add_parser("collect", help="record scripted-expert demonstrations (Meta-World) into a dataset",
                        description="Record scripted-expert demonstrations into a baku dataset. Resumable: re-run "
                                    "the same command after an interruption to continue.")
-    p.add_argument("suite", choices=["metaworld", "dmc"],
-                   help="simulated suite (dmc: from RL experts trained by `baku experts dmc`, state only)")
-    p.add_argument("--tasks", default="paper",
-                   help="task set (paper = the 36 tasks of the paper's table, mt10, mt50, easy) or a comma-separated "
-                        "list, e.g. drawer-open,button-press-topdown (default: paper)")
+    p.add_argument("suite", choices=["metaworld", "dmc", "libero"],
+                   help="simulated suite (dmc: from RL experts trained by `baku experts dmc`, state only; libero: "
+                        "scripted planners, one <task>_demo.hdf5 per task in LIBERO's official layout, "
+                        "docs/libero.md)")
+    p.add_argument("--tasks", default=None,
+                   help="task set (Meta-World: paper = the 36 tasks of the paper's table, mt10, mt50, easy; LIBERO: "
+                        "libero_spatial, libero_object, libero_goal, libero_10, libero_90) or a comma-separated "
+                        "list, e.g. drawer-open,button-press-topdown or libero_10:0,libero_10:3 (default: paper; "
+                        "LIBERO: libero_spatial)")
     p.add_argument("--demos", type=int, default=None,
-                   help="successful demonstrations per task (default: the paper's, Meta-World 35, DMC 500)")
+                   help="successful demonstrations per task (default: the paper's, Meta-World 35, DMC 500; "
+                        "LIBERO 50, as the released files)")
+    p.add_argument("--max-attempts", type=int, default=0,
+                   help="attempts per task before giving up on it (default: 0 = Meta-World/DMC 3 x demos + 10, "
+                        "LIBERO 2 x demos + 10)")
     p.add_argument("--experts", default="experts/dmc", help="dmc: the folder of `baku experts dmc --out`")
-    p.add_argument("--image-size", type=int, default=84, help="square image size in pixels (paper: 84)")
+    p.add_argument("--image-size", type=int, default=None,
+                   help="square image size in pixels (default: 84, the paper's; LIBERO 128, as the released files)")
     p.add_argument("--out", required=True, help="dataset folder to write (built in OUT.partial until complete)")
     p.add_argument("--workers", type=int, default=1,
                    help="worker processes, each with its own renderer (1 = in this process; on 2 cores more rarely "
                         "helps)")
-    p.add_argument("--render", choices=list(RENDER_SETTINGS), default="fast",
-                   help="fast: shadows, reflections and MSAA off (~10x faster on CPU); lowpoly: fast with meshes "
-                        "drawn at about a tenth of their triangles (~2x faster again on Meta-World, physics "
-                        "untouched); default: MuJoCo's visuals. Evaluation uses the same setting as the dataset")
+    p.add_argument("--render", default=None,
+                   help="Meta-World/DMC: one of " + ", ".join(RENDER_SETTINGS) + " (default: fast). fast: shadows, "
+                        "reflections and MSAA off (~10x faster on CPU); lowpoly: fast with meshes drawn at about a "
+                        "tenth of their triangles (~2x faster again on Meta-World, physics untouched); default: "
+                        "MuJoCo's visuals. LIBERO: the suite's render settings (default: benchmark, as the released "
+                        "files; recorded in each file as baku_render). Evaluation uses the same setting as the "
+                        "dataset")
     p.add_argument("--camera", default=None, help="override the per-task camera (corner/corner3) for every task")
     p.add_argument("--tail", type=int, default=None,
                    help="steps recorded after the first success (default: the suite's, Meta-World 25, DMC 5; a "
@@ -49,26 +61,65 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from baku.cli import UserError
-    from baku.suites.base import SuiteError
+
+    if args.suite == "libero":
+        return run_libero(args)
+    from baku.suites.render import RENDER_SETTINGS
+
+    if (args.render or "fast") not in RENDER_SETTINGS:
+        raise UserError(f"--render {args.render!r}: choose one of {', '.join(RENDER_SETTINGS)}")
     from baku.suites.collect import CollectConfig, collect
-    from baku.suites.render import RenderBackendError
 
     dmc = args.suite == "dmc"  # state only unless asked otherwise: DMC policies run on states
-    cfg = CollectConfig(suite=args.suite, tasks=args.tasks, demos=args.demos or (500 if dmc else 35),
-                        image_size=args.image_size, out=args.out, workers=args.workers, render=args.render,
+    cfg = CollectConfig(suite=args.suite, tasks=args.tasks or "paper", demos=args.demos or (500 if dmc else 35),
+                        image_size=args.image_size or 84, out=args.out, workers=args.workers,
+                        render=args.render or "fast", max_attempts=args.max_attempts,
                         camera=args.camera, tail=args.tail, after_success=args.after_success,
                         images=not (args.no_images or dmc),
                         experts=args.experts if dmc else "", starts=args.starts)
-    try:
-        summary = collect(cfg, progress=not args.no_progress)
-    except (SuiteError, RenderBackendError) as e:
-        raise UserError(str(e)) from None
-    except KeyboardInterrupt:
-        print(f"baku collect: interrupted; every finished episode is kept in {args.out}.partial. Re-run the same "
-              "command to resume.")
+    summary = _guarded(lambda: collect(cfg, progress=not args.no_progress), f"in {args.out}.partial")
+    if summary is None:
         return 130
     print(format_summary(summary))
     return 0 if not summary["short"] else 1
+
+
+def _guarded(run_collection, kept_where: str) -> dict | None:
+    """``run_collection()``'s summary; bad input as a UserError; None after Ctrl-C, saying how to resume."""
+    from baku.cli import UserError
+    from baku.suites.base import SuiteError
+    from baku.suites.render import RenderBackendError
+
+    try:
+        return run_collection()
+    except (SuiteError, RenderBackendError) as e:
+        raise UserError(str(e)) from None
+    except KeyboardInterrupt:
+        print(f"baku collect: interrupted; every finished episode is kept {kept_where}. Re-run the same command "
+              "to resume.")
+        return None
+
+
+def run_libero(args: argparse.Namespace) -> int:
+    from baku.suites import libero_demos
+
+    cfg = libero_demos.LiberoCollectConfig(
+        tasks=args.tasks or "libero_spatial", demos=args.demos or 50, out=args.out, image_size=args.image_size or 128,
+        render=args.render or "benchmark", workers=args.workers, max_attempts=args.max_attempts,
+        expert=libero_demos.DEFAULT_EXPERT)
+    summary = _guarded(lambda: libero_demos.collect_libero(cfg, progress=not args.no_progress),
+                       f"under {args.out}/.collect")
+    if summary is None:
+        return 130
+    print(f"{args.out}: expert success per task (kept / attempts, mean length), {summary['wall_s']:.0f} s this run:")
+    for task, s in summary["tasks"].items():
+        rate = "n/a" if s["success_rate"] is None else f"{100 * s['success_rate']:.0f}%"
+        mean = "" if s["mean_length"] is None else f", {s['mean_length']:.0f} steps"
+        print(f"  {task:60s} {s['successes']:4d} / {s['attempts']:<4d} {rate}{mean}  {s['status']}")
+    print(f"summary: {summary['path']}")
+    if summary["short"]:
+        print("WARNING: not complete: " + "; ".join(summary["short"]))
+    return 1 if summary["short"] else 0
 
 
 def format_summary(summary: dict) -> str:

@@ -184,7 +184,7 @@ def _work(cfg: CollectConfig, job: dict, emit) -> None:
     emit("done", {"task": job["task"], "got": got, "need": job["need"]})
 
 
-def _worker_main(cfg: CollectConfig, jobs: "mp.Queue", results: "mp.Queue") -> None:
+def _worker_main(cfg, jobs: "mp.Queue", results: "mp.Queue", work=None) -> None:
     from baku.lifetime import exit_with_parent
 
     exit_with_parent()  # a killed writer must not leave workers rendering episodes nobody will keep
@@ -194,7 +194,7 @@ def _worker_main(cfg: CollectConfig, jobs: "mp.Queue", results: "mp.Queue") -> N
             job = jobs.get()
             if job is None:
                 return
-            _work(cfg, job, lambda kind, payload: results.put((kind, payload)))
+            (work or _work)(cfg, job, lambda kind, payload: results.put((kind, payload)))
     except BaseException as e:  # noqa: BLE001  report to the writer, which turns it into a message
         results.put(("error", {"message": f"{type(e).__name__}: {e}", "user": isinstance(e, (SuiteError,))
                                or type(e).__name__ == "RenderBackendError"}))
@@ -295,7 +295,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             for job in jobs:
                 _work(cfg, job, handle)
         else:
-            _run_parallel(cfg, jobs, handle)
+            run_parallel(cfg, jobs, handle)
     finally:
         bar.close()
     wall = time.perf_counter() - t_start
@@ -310,7 +310,9 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             "frames": frames, "steps_per_s": frames / wall if wall > 0 else 0.0, "images": cfg.images}
 
 
-def _run_parallel(cfg: CollectConfig, jobs: list[dict], handle) -> None:
+def run_parallel(cfg, jobs: list[dict], handle, work=None) -> None:
+    """Hand ``jobs`` to ``cfg.workers`` processes running ``work(cfg, job, emit)`` (default: this module's
+    expert collection); ``handle(kind, payload)`` gets every event in this process, until each job is "done"."""
     ctx = mp.get_context("spawn")  # fresh interpreters: no GL context or torch state inherited
     job_q, res_q = ctx.Queue(), ctx.Queue()
     n = min(cfg.workers, len(jobs))
@@ -318,7 +320,7 @@ def _run_parallel(cfg: CollectConfig, jobs: list[dict], handle) -> None:
         job_q.put(job)
     for _ in range(n):
         job_q.put(None)
-    procs = [ctx.Process(target=_worker_main, args=(cfg, job_q, res_q), daemon=True) for _ in range(n)]
+    procs = [ctx.Process(target=_worker_main, args=(cfg, job_q, res_q, work), daemon=True) for _ in range(n)]
     for p in procs:
         p.start()
     try:
