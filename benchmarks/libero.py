@@ -10,9 +10,9 @@
     # evaluate 50 episodes per task (one per fixed init state), sharded over N machines.
     python benchmarks/libero.py paper --data ~/LIBERO/datasets/libero_90 --suite libero_90 --dry-run
 
-The smoke's demonstrations are not an expert's (LIBERO has no scripted experts; its demos are
-human teleoperation): each is a smooth random end-effector motion from the task's init states,
-so the smoke measures the path and its costs, not success. Its success rate is expected to be 0.
+The smoke's demonstrations are not an expert's: each is a smooth random end-effector motion from a
+fresh placement, written by the same writer as `baku collect libero` (LIBERO's official layout), so the
+smoke measures the path and its costs, not success. Its success rate is expected to be 0.
 """
 
 from __future__ import annotations
@@ -46,20 +46,18 @@ def _machine():
 load_info, machine_info, quiet_label = (getattr(_machine(), n) for n in ("load_info", "machine_info", "quiet_label"))
 
 BAKU = [sys.executable, "-m", "baku"]
-CAP_INDEX = 5  # LIBERO's create_dataset.py skips the first 5 steps (force sensor settling)
-
-
 def record_official(path: Path, task: str, demos: int, steps: int, image_size: int = 128, seed: int = 0) -> dict:
-    """Roll out ``demos`` smooth random motions of ``task`` and write them as LIBERO's create_dataset.py does.
+    """Roll out ``demos`` smooth random motions of ``task`` and write them with baku's writer of LIBERO's layout.
 
-    Per step j (of the kept ones): ``states[j]`` is the sim state *before* ``actions[j]``, every
-    ``obs/*[j]`` the observation returned by ``env.step(actions[j])`` (after it), images upside
-    down as the renderer returns them (``macros_image_convention = opengl``).
+    The same file ``baku collect libero`` writes (``baku.suites.libero_hdf5``: create_dataset.py's keys and
+    alignment, the first 5 steps not recorded), from the same fresh starts (``libero_demos.sample_start``), with
+    random motions in place of the expert: ``steps`` recorded steps per demo.
     """
-    import h5py
+    import tempfile
 
     from baku.suites import get_suite
-    from baku.suites.libero import catalogue, init_states
+    from baku.suites.libero_demos import sample_start
+    from baku.suites.libero_hdf5 import CAP_INDEX, EpisodeRecorder, assemble, data_attrs, write_part
 
     suite = get_suite("libero")
     info = suite.task(task)
@@ -67,53 +65,22 @@ def record_official(path: Path, task: str, demos: int, steps: int, image_size: i
     inner = env._env  # LIBERO's ControlEnv: the recorder writes what the raw env returns
     rng = np.random.default_rng(seed)
     t0, n = time.perf_counter(), 0
-    with h5py.File(path, "w") as f:
-        grp = f.create_group("data")
-        bddl = catalogue()[info.name]["bddl"]
-        grp.attrs["problem_info"] = json.dumps({"problem_name": "libero", "domain_name": "robosuite",
-                                                "language_instruction": info.instruction})
-        grp.attrs["bddl_file_name"] = bddl
-        grp.attrs["env_args"] = json.dumps({"type": 1, "env_name": info.name, "bddl_file": bddl,
-                                            "env_kwargs": {"camera_heights": image_size}})
-        grp.attrs["macros_image_convention"] = "opengl"
-        total = 0
+    with tempfile.TemporaryDirectory(dir=path.parent) as parts:
+        files = []
         for d in range(demos):
-            inner.reset()
-            inner.set_init_state(init_states(info.name)[d % 50])
+            _, start = sample_start(env, seed * 1000 + d)
             phase = rng.uniform(0, 2 * np.pi, size=6)
-            rows: dict[str, list] = {k: [] for k in ("states", "actions", "agentview_rgb", "eye_in_hand_rgb",
-                                                     "joint_states", "gripper_states", "ee_pos", "ee_ori")}
+            rec = EpisodeRecorder()
             for j in range(steps + CAP_INDEX):
                 a = np.concatenate([0.6 * np.sin(j / 9 + phase), [1.0 if j > steps // 2 else -1.0]])
                 a[3:6] *= 0.2
-                before = inner.get_sim_state().copy()
+                before = inner.get_sim_state()
                 obs, _, _, _ = inner.step(a)
+                rec.step(before, a, obs)
                 n += 1
-                if j < CAP_INDEX:
-                    continue
-                rows["states"].append(before)
-                rows["actions"].append(a)
-                rows["agentview_rgb"].append(obs["agentview_image"])
-                rows["eye_in_hand_rgb"].append(obs["robot0_eye_in_hand_image"])
-                rows["joint_states"].append(obs["robot0_joint_pos"])
-                rows["gripper_states"].append(obs["robot0_gripper_qpos"])
-                rows["ee_pos"].append(obs["robot0_eef_pos"])
-                rows["ee_ori"].append(obs["robot0_eef_quat"][:3])
-            demo = grp.create_group(f"demo_{d}")
-            obs_grp = demo.create_group("obs")
-            for k in ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "ee_pos", "ee_ori"):
-                obs_grp.create_dataset(k, data=np.stack(rows[k]))
-            demo.create_dataset("actions", data=np.stack(rows["actions"]))
-            demo.create_dataset("states", data=np.stack(rows["states"]))
-            done = np.zeros(steps, dtype=np.uint8)
-            done[-1] = 1
-            demo.create_dataset("rewards", data=done)
-            demo.create_dataset("dones", data=done)
-            demo.attrs["num_samples"] = steps
-            demo.attrs["init_state"] = rows["states"][0]
-            total += steps
-        grp.attrs["num_demos"] = demos
-        grp.attrs["total"] = total
+            files.append(Path(parts) / f"demo_{d}.h5part")
+            write_part(files[-1], rec, inner.env.sim.model.get_xml(), {"baku_seed": seed * 1000 + d, **start})
+        assemble(files, path, data_attrs(env, "benchmark"))
     env.close()
     return {"task": info.name, "env_steps": n, "seconds": time.perf_counter() - t0}
 

@@ -284,3 +284,12 @@ def test_help_shows_the_defaults(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert "LIBERO: libero_spatial" in text and "LIBERO 50" in text and "LIBERO 128" in text
     assert "LIBERO 2 x demos + 10" in text and "default: benchmark" in text
+
+
+def test_workers_collect_tasks_in_their_own_processes(tmp_path):
+    """--workers 2: each task in a spawned process with its own env, writing its own file."""
+    tasks = ld_tasks() + [ld_tasks_goal()]
+    summary = ld.collect_libero(_cfg(tmp_path, tasks=tasks, demos=1, workers=2), progress=False)
+    assert not summary["short"] and {s["successes"] for s in summary["tasks"].values()} == {1}
+    assert sorted(p.name for p in tmp_path.glob("*_demo.hdf5")) == sorted(f"{t}_demo.hdf5" for t in tasks)
+    assert import_hdf5(tmp_path, tmp_path / "data", Hdf5Options(progress=False))["episodes"] == 2

@@ -289,8 +289,9 @@ def write_summary(out: str | Path, tasks: dict[str, dict]) -> Path:
     path = Path(out) / SUMMARY
     old = json.loads(path.read_text()) if path.exists() else {}
     merged = {**old.get("tasks", {}), **tasks}
-    body = {"tasks": merged, "start_rule": f"fresh placements from the BDDL regions, each movable object more than "
-                                           f"{START_TOL_M * 1000:.0f} mm from every evaluation init state",
+    body = {"tasks": merged, "start_rule": f"fresh placements from the BDDL regions; one whose movable objects all "
+                                           f"lie within {START_TOL_M * 1000:.0f} mm of one evaluation init state "
+                                           "is drawn again",
             "success_rule": f"first success, then held {HOLD_STEPS} steps and one more (collect_demonstration.py)"}
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(body, indent=1))
