@@ -55,6 +55,12 @@ def add_parser(sub) -> None:
                    help="Meta-World start states (default: those the checkpoint's dataset was collected with): "
                         "random = fresh object/goal positions per seed, benchmark = Meta-World's 50 fixed "
                         "variations per task")
+    p.add_argument("--render", default=None, metavar="SETTING",
+                   help="render setting (default: the one the checkpoint's dataset was rendered with; Meta-World "
+                        "fast/default/lowpoly, LIBERO benchmark/fast/lowpoly); another one is refused unless "
+                        "--render-mismatch")
+    p.add_argument("--render-mismatch", action="store_true",
+                   help="render with --render although the dataset was rendered otherwise")
     p.add_argument("--shard", default=None, metavar="K/N",
                    help="run shard K of N (0-based: 0/4 .. 3/4) of the (task, episode) pairs and write "
                         "OUT/shard-K-of-N.json; 'baku eval merge OUT' makes the report (docs/evaluation.md)")
@@ -126,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
                      horizon=args.horizon, success=args.success, videos=args.videos, seed_offset=args.seed_offset,
                      video_size=args.video_size,
                      threads=args.threads, out=str(out), progress=not args.no_progress, ensemble=args.ensemble,
-                     dataset=args.dataset, shard=shard, exact=args.exact, starts=args.starts)
+                     dataset=args.dataset, shard=shard, exact=args.exact, starts=args.starts,
+                     render=args.render, render_mismatch=args.render_mismatch)
     try:
         results = evaluate_policy(policy, cfg)
     except (SuiteError, RenderBackendError) as e:

@@ -55,6 +55,10 @@ class EvalConfig:
     per process, where it costs nothing; see the module docstring)."""
     starts: str | None = None
     """Start-state protocol (Meta-World: random / benchmark; None = the one the dataset was collected with)."""
+    render: str | None = None
+    """Render setting (None = the dataset's; another one than the dataset's is refused unless ``render_mismatch``)."""
+    render_mismatch: bool = False
+    """Allow ``render`` to differ from the dataset's setting (the policy sees images unlike its training images)."""
     extra: dict = field(default_factory=dict)
 
 
@@ -127,11 +131,30 @@ def plan(policy, cfg: EvalConfig) -> dict[str, Any]:
     horizons = {t: cfg.horizon or suite.task(t).horizon for t in tasks}
     starts = suite.start_protocol(cfg.starts or info.get("starts"))  # SuiteError before any env starts
     return {"suite": suite_name, "suite_obj": suite, "tasks": tasks, "horizons": horizons, "episodes": episodes,
-            "render": info.get("render", "fast"), "image_size": image_size, "camera": info.get("camera_override"),
+            "render": render_setting(suite, info, cfg), "image_size": image_size, "camera": info.get("camera_override"),
             "starts": starts,
             "instructions": {t: suite.task(t).instruction for t in tasks},
             # DMC has no success: its episodes are scored by return / return_scale (baku.eval.stats)
             "metric": getattr(suite, "metric", "success"), "return_scale": float(getattr(suite, "return_scale", 1.0))}
+
+
+def render_setting(suite, info: dict, cfg: EvalConfig) -> str:
+    """The setting episodes render with: the dataset's (``info["render"]``; a dataset that records none was
+    rendered with the suite's ``default_render``, Meta-World ``fast``, LIBERO ``benchmark``). An explicit
+    ``cfg.render`` must be one of the suite's settings and, unless ``cfg.render_mismatch``, the dataset's."""
+    from baku.suites.render import RENDER_SETTINGS
+
+    trained = info.get("render") or getattr(suite, "default_render", "fast")
+    if cfg.render in (None, ""):
+        return trained
+    valid = tuple(getattr(suite, "render_settings", RENDER_SETTINGS))
+    if cfg.render not in valid:
+        raise SuiteError(f"unknown {suite.name} render setting {cfg.render!r}; choose one of {', '.join(valid)}")
+    if cfg.render != trained and not cfg.render_mismatch:
+        raise SuiteError(f"--render {cfg.render}: the checkpoint's dataset was rendered with {trained!r}, so its "
+                         f"policy would see images unlike its training images; evaluate with {trained!r} (the "
+                         f"default) or pass --render-mismatch to render with {cfg.render!r} anyway")
+    return cfg.render
 
 
 def _check_cameras(policy, suite, suite_name: str, tasks: list[str], cams: list[str], image_size: int) -> None:

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from baku.suites import libero_render
 from baku.suites.base import Suite, SuiteEnv, SuiteError, TaskInfo, register
 from baku.suites.render import RenderBackendError, backend_help, import_mujoco
 
@@ -99,9 +100,12 @@ def init_states(task: str) -> np.ndarray:
 class LiberoEnv(SuiteEnv):
     """One LIBERO task: robosuite env, its renderer, the benchmark's initial states."""
 
-    def __init__(self, task: TaskInfo, image_size: int = 128, images: bool = True):
+    def __init__(self, task: TaskInfo, image_size: int = 128, images: bool = True, render: str | None = None):
         if not 8 <= int(image_size) <= 1024:
             raise SuiteError(f"image size {image_size} is out of range [8, 1024]")
+        # the render setting (baku.suites.libero_render); a state-only env compiles through it too (no visuals change)
+        self._render = libero_render.RenderState(render if images else None)
+        self.render_setting = self._render.setting
         import_mujoco()  # MUJOCO_GL defaults and checks before robosuite imports mujoco
         self.task, self.image_size = task, int(image_size)
         self.cameras = list(CAMERAS) if images else []
@@ -112,6 +116,8 @@ class LiberoEnv(SuiteEnv):
                 warnings.simplefilter("ignore")
                 from libero.libero.envs import OffScreenRenderEnv
                 from libero.libero.envs.env_wrapper import ControlEnv
+            with warnings.catch_warnings(), libero_render.building(self._render):
+                warnings.simplefilter("ignore")
                 if images:
                     self._env = OffScreenRenderEnv(bddl_file_name=bddl, camera_heights=self.image_size,
                                                    camera_widths=self.image_size)
@@ -123,6 +129,7 @@ class LiberoEnv(SuiteEnv):
             if images and any(w in str(e).lower() for w in ("egl", "gl", "opengl", "display", "context")):
                 raise RenderBackendError(backend_help(e)) from None
             raise
+        libero_render.attach(self._env.env, self._render)
         self._started = False
         self.t = 0
 
@@ -135,10 +142,8 @@ class LiberoEnv(SuiteEnv):
     def reset(self, seed: int) -> dict[str, Any]:
         """Init state ``seed mod 50`` of the benchmark, then the 10 no-op warm-up steps."""
         self._env.seed(int(seed))
-        self._env.reset()
-        raw = self._env.set_init_state(self._init_states[int(seed) % len(self._init_states)])
-        for _ in range(NUM_WAIT_STEPS):
-            raw, _, _, _ = self._env.step(NOOP)
+        raw = libero_render.warm_up(self._env, self._render, self._init_states[int(seed) % len(self._init_states)],
+                                    NUM_WAIT_STEPS, NOOP, len(self.cameras))  # renders only the last step
         self._started, self.t = True, 0
         return self._observe(raw)
 
@@ -168,6 +173,7 @@ class LiberoEnv(SuiteEnv):
             self._env.close()
         except Exception:  # noqa: BLE001
             pass
+        self._render.close()
 
 
 class LiberoSuite(Suite):
@@ -178,6 +184,8 @@ class LiberoSuite(Suite):
     max_horizon = max(MAX_STEPS.values()) + 80  # 600: room above LIBERO-10's 520 for longer runs
     default_episodes = N_INIT_STATES
     envs_per_process = 1
+    render_settings = libero_render.RENDER_SETTINGS
+    default_render = libero_render.DEFAULT
 
     def __init__(self):
         self._tasks = catalogue()
@@ -219,14 +227,15 @@ class LiberoSuite(Suite):
         self.task(task)
         return list(CAMERAS)
 
-    def make_env(self, task: str, image_size: int = 128, render: str = "fast", camera: str | None = None,
+    def make_env(self, task: str, image_size: int = 128, render: str | None = None, camera: str | None = None,
                  images: bool = True) -> LiberoEnv:
-        # ``render`` is Meta-World's render setting; LIBERO renders as the benchmark does (the
-        # imported demonstrations were rendered that way), so there is nothing to choose.
+        """``render``: a LIBERO render setting (``baku.suites.libero_render``; None = ``benchmark``, the
+        official datasets' frames)."""
+        render = libero_render.check_setting(render)
         if camera not in (None, "", "agentview"):
             raise SuiteError(f"LIBERO renders both its cameras ({', '.join(CAMERAS)}); a camera override "
                              f"({camera!r}) does not apply")
-        return LiberoEnv(self.task(task), image_size=image_size, images=images)
+        return LiberoEnv(self.task(task), image_size=image_size, images=images, render=render)
 
 
 register("libero", LiberoSuite)

@@ -74,8 +74,32 @@ def simplify_triangles(faces: np.ndarray, verts: np.ndarray, ratio: float = FACE
     return dst[:n].reshape(-1, 3).astype(np.int32)
 
 
-def simplify_render_meshes(model, ratio: float = FACE_RATIO, error: float = MAX_ERROR) -> dict:
+def _welded(faces: np.ndarray, verts: np.ndarray, normals: np.ndarray):
+    """(faces over one representative per group of vertices at one position, the group's mean normal per
+    representative). Meshes stored one vertex per corner (LIBERO's) have no shared edges for ``simplify`` to
+    collapse; welded, they do. Welding by texture coordinate too kept UV seams as borders and simplified
+    almost nothing (LIBERO-10 task 0: 415k -> 407k triangles), so a representative's texture coordinate is
+    its first corner's: textures slip along seams. faces: int[F, 3] into ``verts``; normals: float[V, 3] (each
+    vertex's first corner's). Returns (faces int[F, 3] over the representatives' positions float[U, 3], the
+    representatives' vertex ids int[U], normals float[V, 3]); simplify over the compact positions (unreferenced
+    duplicates made meshoptimizer keep almost every triangle)."""
+    _, first, inverse = np.unique(np.round(np.asarray(verts, np.float64), 6), axis=0, return_index=True,
+                                  return_inverse=True)
+    inverse = inverse.reshape(-1)
+    mean = np.zeros((len(first), 3))
+    np.add.at(mean, inverse, normals)
+    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
+    out = np.array(normals, dtype=np.float64)
+    out[first] = mean
+    return inverse[faces], np.ascontiguousarray(verts[first]), first, out
+
+
+def simplify_render_meshes(model, ratio: float = FACE_RATIO, error: float = MAX_ERROR, weld: bool = False,
+                           meshes=None) -> dict:
     """Rewrite ``model``'s mesh faces in place; call before the first renderer is made for it.
+
+    ``weld``: simplify over welded vertices (``_welded``), for meshes stored one vertex per corner.
+    ``meshes``: the mesh ids to simplify (None = all).
 
     Returns ``{"faces_before": int, "faces_after": int, "meshes": int}`` (meshes simplified).
     Raises SuiteError for a model with rangefinder sensors (their rays hit mesh faces).
@@ -90,18 +114,28 @@ def simplify_render_meshes(model, ratio: float = FACE_RATIO, error: float = MAX_
         fa, fn = int(model.mesh_faceadr[mid]), int(model.mesh_facenum[mid])
         va, vn = int(model.mesh_vertadr[mid]), int(model.mesh_vertnum[mid])
         before += fn
-        if fn < MIN_FACES:
+        if fn < MIN_FACES or (meshes is not None and mid not in meshes):
             after += fn
             continue
         faces = np.array(model.mesh_face[fa:fa + fn])
-        new = simplify_triangles(faces, model.mesh_vert[va:va + vn], ratio, error)
+        normal_of = _first_corner(faces, np.array(model.mesh_facenormal[fa:fa + fn]), vn)
+        textured = model.mesh_texcoordnum[mid] > 0
+        tex_of = _first_corner(faces, np.array(model.mesh_facetexcoord[fa:fa + fn]), vn) if textured else None
+        verts = model.mesh_vert[va:va + vn]
+        if weld:
+            na = int(model.mesh_normaladr[mid])
+            welded, pos, first, smooth = _welded(faces, verts, model.mesh_normal[na + np.maximum(normal_of, 0)])
+            new = first[simplify_triangles(welded, pos, ratio, error)]
+        else:
+            new = simplify_triangles(faces, verts, ratio, error)
         if len(new) == 0 or len(new) >= fn:
             after += fn
             continue
-        normal_of = _first_corner(faces, np.array(model.mesh_facenormal[fa:fa + fn]), vn)
         model.mesh_facenormal[fa:fa + len(new)] = normal_of[new]
-        if model.mesh_texcoordnum[mid] > 0:
-            tex_of = _first_corner(faces, np.array(model.mesh_facetexcoord[fa:fa + fn]), vn)
+        if weld:  # the representatives' normal slots take their groups' mean (only they are drawn now)
+            used = np.unique(new)
+            model.mesh_normal[na + normal_of[used]] = smooth[used]
+        if textured:
             model.mesh_facetexcoord[fa:fa + len(new)] = tex_of[new]
         model.mesh_face[fa:fa + len(new)] = new
         model.mesh_facenum[mid] = len(new)

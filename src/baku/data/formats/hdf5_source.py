@@ -247,6 +247,14 @@ class FilePlan:
     instruction: str
     task: str
     cameras: dict[str, str]
+    render: str = "benchmark"  # data.attrs["baku_render"] (baku's LIBERO demo writer); official files: benchmark
+
+
+def render_of(f) -> str:
+    """The render setting a file's frames were made with: ``data.attrs["baku_render"]``, else ``benchmark``
+    (LIBERO's own renderer, which made the official files)."""
+    v = f["data"].attrs.get("baku_render")
+    return (v.decode() if isinstance(v, bytes) else str(v)) if v is not None else "benchmark"
 
 
 def plan(src: str | Path, opts: "Hdf5Options") -> list[FilePlan]:
@@ -267,7 +275,8 @@ def plan(src: str | Path, opts: "Hdf5Options") -> list[FilePlan]:
                                        f"proprio {','.join(RENDERED_PROPRIO)} (or none) and --state states; "
                                        f"got cameras {sorted(cameras)}, proprio {opts.proprio}, state {opts.state}")
             steps = {d: check_demo(f, d, cameras, opts, str(path), widths) for d in demos}
-            out.append(FilePlan(path, source, demos, steps, instruction_for(f, path, opts), task_name(path), cameras))
+            out.append(FilePlan(path, source, demos, steps, instruction_for(f, path, opts), task_name(path), cameras,
+                                render_of(f)))
     cams = {tuple(sorted(p.cameras.items())) for p in out}
     if len(cams) > 1:
         raise DatasetError(f"the files have different image keys ({sorted(cams)}); choose them with --cameras")

@@ -41,8 +41,8 @@ class Rerenderer:
     Keeps one live env: robosuite holds one render context per process.
     """
 
-    def __init__(self, image_size: int):
-        self.image_size = int(image_size)
+    def __init__(self, image_size: int, render: str = "benchmark"):
+        self.image_size, self.render_setting = int(image_size), render
         self.suite = libero_suite()
         self.task: str | None = None
         self.env = None
@@ -60,7 +60,7 @@ class Rerenderer:
         if task != self.task:
             self.close()
             try:
-                self.env = self.suite.make_env(task, image_size=self.image_size)
+                self.env = self.suite.make_env(task, image_size=self.image_size, render=self.render_setting)
             except Exception as e:
                 raise DatasetError(f"{where}: cannot create the LIBERO env of task {task!r} "
                                    f"({type(e).__name__}: {e})") from None

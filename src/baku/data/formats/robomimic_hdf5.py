@@ -172,6 +172,18 @@ def _render_size(plans: list[FilePlan], opts: Hdf5Options) -> int:
     return 128
 
 
+def render_setting(plans: list[FilePlan], existing: str | None) -> str:
+    """The one render setting of the files' frames (``hdf5_source.render_of``); DatasetError, naming files and
+    settings, when they differ from each other or from the dataset being appended to (``existing``)."""
+    found = {p.render: p.source for p in plans}
+    if len(found) > 1 or (existing and existing not in found):
+        where = ", ".join(f"{r} ({s})" for r, s in found.items())
+        old = f"; {existing} in the dataset it would append to" if existing and existing not in found else ""
+        raise DatasetError(f"the files' frames were rendered with different LIBERO render settings: {where}{old}. "
+                           "Import each setting into its own dataset (evaluation renders with one setting)")
+    return next(iter(found))
+
+
 def import_hdf5(src: str | Path, out: str | Path, opts: Hdf5Options | None = None) -> dict:
     """Import one file or a folder of files. Returns a summary (episodes written/skipped, files)."""
     opts = (opts or Hdf5Options()).resolved()
@@ -180,11 +192,12 @@ def import_hdf5(src: str | Path, out: str | Path, opts: Hdf5Options | None = Non
     image_size = _render_size(plans, opts) if opts.align == "rerender" else opts.image_size
     settings = _settings(opts, plans[0].cameras, image_size)
     check_resume(out, settings)
+    render = render_setting(plans, existing_info(out).get("render"))
     renderer = None
     if opts.align == "rerender":
         from baku.data.formats.libero_rerender import Rerenderer
 
-        renderer = Rerenderer(image_size)  # fails here, before writing, when the simulator is missing
+        renderer = Rerenderer(image_size, render)  # fails here, before writing, when the simulator is missing
         for p in plans:
             renderer.check_task(p.task, p.source)
         opts = Hdf5Options(**{**opts.__dict__, "image_size": image_size})
@@ -194,7 +207,7 @@ def import_hdf5(src: str | Path, out: str | Path, opts: Hdf5Options | None = Non
             "action_meaning": preset["action_meaning"], "alignment": ALIGN_NOTES[opts.align],
             "tasks_info": {**existing_info(out).get("tasks_info", {}), **tasks}}
     if opts.preset == "libero":
-        meta["suite"] = "libero"
+        meta["suite"], meta["render"] = "libero", render
     written = skipped = 0
     try:
         with DatasetWriter(out, meta=meta) as w, w.rollback_on_error():  # a failed append: as it was
