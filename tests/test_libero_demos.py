@@ -283,7 +283,7 @@ def test_help_shows_the_defaults(capsys):
         main(["collect", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "LIBERO: libero_spatial" in text and "LIBERO 50" in text and "LIBERO 128" in text
-    assert "LIBERO 2 x demos + 10" in text and "default: benchmark" in text
+    assert "LIBERO 2 x demos + 10" in text and "benchmark (default" in text
 
 
 def test_workers_collect_tasks_in_their_own_processes(tmp_path):

@@ -38,9 +38,9 @@ def add_parser(sub) -> None:
                    help="Meta-World/DMC: one of " + ", ".join(RENDER_SETTINGS) + " (default: fast). fast: shadows, "
                         "reflections and MSAA off (~10x faster on CPU); lowpoly: fast with meshes drawn at about a "
                         "tenth of their triangles (~2x faster again on Meta-World, physics untouched); default: "
-                        "MuJoCo's visuals. LIBERO: the suite's render settings (default: benchmark, as the released "
-                        "files; recorded in each file as baku_render). Evaluation uses the same setting as the "
-                        "dataset")
+                        "MuJoCo's visuals. LIBERO: benchmark (default: the released files' frames), fast (MSAA off) or "
+                        "lowpoly (docs/libero.md), recorded in each file as baku_render. Evaluation uses the same "
+                        "setting as the dataset")
     p.add_argument("--camera", default=None, help="override the per-task camera (corner/corner3) for every task")
     p.add_argument("--tail", type=int, default=None,
                    help="steps recorded after the first success (default: the suite's, Meta-World 25, DMC 5; a "

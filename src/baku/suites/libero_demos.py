@@ -26,6 +26,7 @@ render context per process); the workers write their own task's files, the main 
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import os
@@ -106,15 +107,17 @@ def start_distance(env, state: np.ndarray, init: np.ndarray) -> tuple[float, int
 
 def sample_start(env, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
     """Reset ``env`` (a LiberoEnv) to a fresh placement from the BDDL regions, seeded by ``seed``, never within
-    ``START_TOL_M`` of one of the task's 50 evaluation states. Returns (robosuite's raw observation, start info);
-    raises SuiteError when ``MAX_DRAWS`` placements were all too close."""
+    ``START_TOL_M`` of one of the task's 50 evaluation states. Returns (robosuite's raw observation, its frames
+    left blank, and start info); raises SuiteError when ``MAX_DRAWS`` placements were all too close."""
     from baku.suites.libero import init_states
 
     init = init_states(env.task.name)
     inner = env._env
     inner.seed(int(seed))  # np.random.seed: the RNG the placement samplers draw from
+    render = getattr(env, "_render", None)  # the suite's render state: skip the frames a reset draws, unread here
     for draw in range(1, MAX_DRAWS + 1):
-        raw = inner.reset()
+        with render.skipping() if render is not None else contextlib.nullcontext():
+            raw = inner.reset()
         dist, k = start_distance(env, inner.get_sim_state(), init)
         if dist > START_TOL_M:
             return raw, {"baku_start_draws": draw, "baku_start_distance_m": dist, "baku_start_nearest_init": k}
@@ -313,6 +316,9 @@ def collect_libero(cfg: LiberoCollectConfig, progress: bool = True) -> dict[str,
         raise SuiteError("--demos and --workers must be >= 1")
     if not cfg.out:
         raise SuiteError("an output folder (--out) is required")
+    from baku.suites.libero_render import check_setting
+
+    cfg.render = check_setting(cfg.render)  # before anything is written
     _check_settings(cfg)
     _, plan_support = load_expert(cfg.expert)
     stats: dict[str, dict] = {}
