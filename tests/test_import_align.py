@@ -119,9 +119,9 @@ def test_tasks_info_names_every_task_even_with_one_instruction(tmp_path):
 class FakeLiberoEnv:
     """Stands in for the LIBERO suite's env: the observation of state s encodes s[0] (the step index)."""
 
-    def __init__(self, task, image_size, log):
+    def __init__(self, task, image_size, render, log):
         self.size, self.log = image_size, log
-        log.append(("make_env", task, image_size))
+        log.append(("make_env", task, image_size, render))
 
     def observe_state(self, state):
         t = float(state[0])
@@ -140,8 +140,8 @@ def fake_suite(monkeypatch, log):
             if "SCENE" not in name:
                 raise KeyError(f"unknown LIBERO task {name!r}")
 
-        def make_env(self, task, image_size=128):
-            return FakeLiberoEnv(task, image_size, log)
+        def make_env(self, task, image_size=128, render="benchmark"):
+            return FakeLiberoEnv(task, image_size, render, log)
 
     monkeypatch.setattr(rr, "libero_suite", lambda: Suite())
 
@@ -164,7 +164,8 @@ def test_rerender_pairs_actions_with_the_state_before_them(tmp_path, monkeypatch
     np.testing.assert_array_equal(ep.images["wrist"][:, 0, 0, 0], 10 * a + 1)
     np.testing.assert_array_equal(ep.proprio, np.repeat(a[:, None], 9, axis=1))
     np.testing.assert_array_equal(ep.state[:, 0], a)
-    assert log == [("make_env", "KITCHEN_SCENE3_turn_on_the_stove", 8), ("close",)]  # one env per file
+    # one env per file, rendered with the files' setting (LIBERO's own frames: benchmark)
+    assert log == [("make_env", "KITCHEN_SCENE3_turn_on_the_stove", 8, "benchmark"), ("close",)]
     write_timed(tmp_path / "pick_up_the_cup_demo.hdf5")
     with pytest.raises(DatasetError, match=r"cup_demo.hdf5: task 'pick_up_the_cup' .* is not a LIBERO task"):
         import_hdf5(tmp_path / "pick_up_the_cup_demo.hdf5", tmp_path / "o3", Hdf5Options(align="rerender"))
