@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Idempotent set-up: Debian packages for headless GL, a virtual environment, torch==2.13.0 first
-# (any other torch requirement would pull a multi-GB CUDA build), then baku with its extras and the
-# torch-free client. Re-running it is cheap: each step is skipped when already done.
+# (any other torch requirement would pull a multi-GB CUDA build), then baku (the distribution baku-policy)
+# with its extras and the torch-free client (baku-policy-client). Re-running it is cheap: each step is
+# skipped when already done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${BAKU_VENV:-.venv}
@@ -32,9 +33,17 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
 fi
 "$VENV/bin/python" -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '2.13.0')" 2>/dev/null \
   || { echo "[setup] installing torch==2.13.0 (CPU build)"; $PIP install torch==2.13.0; }
-echo "[setup] installing baku[$EXTRAS]"
-$PIP install -e ".[$EXTRAS]"
-[ -f clients/python/pyproject.toml ] && $PIP install -e clients/python
+# baku's distribution is baku-policy, its client's baku-policy-client. An environment made when they were
+# named baku and baku-client drops those first: two distributions must not both own the baku package.
+for old in baku baku-client; do
+  if $PIP show "$old" >/dev/null 2>&1; then
+    echo "[setup] removing the former distribution name $old"
+    $PIP uninstall -y "$old"
+  fi
+done
+echo "[setup] installing baku-policy[$EXTRAS] and baku-policy-client"
+# One command: baku-policy requires baku-policy-client, which pip takes from clients/python.
+$PIP install -e clients/python -e ".[$EXTRAS]"
 "$VENV/bin/python" -c "import torch; assert torch.__version__.startswith('2.13.0'), torch.__version__"
 echo "$want" > "$stamp"
 echo "[setup] done ($VENV)"

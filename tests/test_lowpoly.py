@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 
 import numpy as np
@@ -117,7 +118,9 @@ def test_small_meshes_and_errors():
 
 def test_missing_meshoptimizer_says_what_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "meshoptimizer", None)
-    with pytest.raises(SuiteError, match="pip install 'baku\\[metaworld\\]'"):
+    from baku.install import install_hint
+
+    with pytest.raises(SuiteError, match=re.escape(install_hint("metaworld"))):
         apply_render_setting(_model(), "lowpoly")
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -137,10 +138,12 @@ def test_missing_onnxruntime_names_the_extra(setup, monkeypatch, capsys):
 
     ck, export, _ = setup
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import onnxruntime -> ImportError
-    with pytest.raises(RuntimeUnavailable, match=r"baku\[onnx\]"):
+    from baku.install import install_hint
+
+    with pytest.raises(RuntimeUnavailable, match=re.escape(install_hint("onnx"))):
         Policy.from_checkpoint(ck, runtime="onnx")
     assert main(["act", str(ck), "--dataset", str(Path(ck).parents[2] / "data"), "--runtime", "onnx"]) == 2
-    assert "baku[onnx]" in capsys.readouterr().err
+    assert install_hint("onnx") in capsys.readouterr().err
     with pytest.raises(ValueError, match="runtime 'tensorrt'"):
         Policy.from_checkpoint(ck, runtime="tensorrt")
 

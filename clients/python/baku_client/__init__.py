@@ -1,4 +1,4 @@
-"""baku-client: talk to a ``baku serve`` policy server without PyTorch.
+"""baku_client (the distribution ``baku-policy-client``): talk to a ``baku serve`` policy server without PyTorch.
 
 numpy + websockets + msgpack only (Pillow optional for JPEG frames).
 """

@@ -9,7 +9,7 @@ sha256 against the metadata (a truncated or modified file); the graph's inputs a
 sizes the metadata states (cameras, image size, history, proprio/state dims, chunk, action dim), naming
 the field that disagrees. ``check_inputs`` then refuses an input that does not fit, naming it.
 
-Needs ``onnxruntime`` (``pip install 'baku-client[onnx]'``); without it loading raises
+Needs ``onnxruntime`` (``pip install 'baku-policy-client[onnx]'``); without it loading raises
 ``RuntimeMissing`` saying so.
 """
 
@@ -40,7 +40,7 @@ class RuntimeMissing(ImportError):
     """onnxruntime is not installed."""
 
 
-def import_onnxruntime(extra: str = "pip install 'baku-client[onnx]'"):
+def import_onnxruntime(extra: str = "pip install 'baku-policy-client[onnx]' (or pip install onnxruntime)"):
     try:
         import onnxruntime
     except ImportError as e:

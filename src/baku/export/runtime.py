@@ -26,7 +26,7 @@ from baku_client.exported import META_NAME, ExportedNetwork, ExportError, InputE
 
 RUNTIMES = ("torch", "onnx")
 TEMP_PREFIX = "baku-onnx-"
-INSTALL = "pip install 'baku[onnx]'  (onnx, onnxruntime, onnxscript)"
+PACKAGES = "onnx, onnxruntime, onnxscript"  # what the onnx extra brings
 
 
 class RuntimeUnavailable(RuntimeError):
@@ -41,8 +41,10 @@ def check_runtime(runtime: str) -> str:
             try:
                 __import__(mod)
             except ImportError:
+                from baku.install import install_hint
+
                 raise RuntimeUnavailable(f"--runtime onnx needs the '{mod}' package, which is not installed; "
-                                         f"install the onnx extra: {INSTALL}") from None
+                                         f"install the onnx extra: {install_hint('onnx')}  ({PACKAGES})") from None
     return runtime
 
 

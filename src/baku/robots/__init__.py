@@ -1,6 +1,7 @@
 """Robots BAKU deploys on: the adapter interface, a simulated arm, and the record/deploy loop.
 
-numpy only (no torch): a robot computer can run these with just ``baku-client`` beside them.
+numpy only (no torch): a robot computer can run these with just the client package
+(``baku-policy-client``, imported as ``baku_client``) beside them.
 Robots are named like ``sim`` (built in) or ``package.module:ClassName`` (your own adapter).
 """
 

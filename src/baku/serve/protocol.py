@@ -3,8 +3,8 @@
 ``baku_client/protocol.py`` (``clients/python``) defines the versioned message schema so
 that a robot machine can speak it without baku or torch. The server imports it from here.
 When the client package is not installed (a bare checkout), it is loaded from the
-repository's ``clients/python`` folder; installed baku wheels depend on ``pip install
-baku-client`` instead (``pip install -e clients/python`` in a checkout).
+repository's ``clients/python`` folder. The baku distribution (``baku-policy``) depends on the
+client's (``baku-policy-client``), so an installed baku always has it.
 """
 
 from __future__ import annotations
@@ -17,8 +17,9 @@ try:
 except ImportError:  # a source checkout without the client installed
     _repo_client = Path(__file__).resolve().parents[3] / "clients" / "python"
     if not (_repo_client / "baku_client" / "protocol.py").exists():
-        raise ImportError("baku serve needs the client package for its protocol: pip install -e clients/python "
-                          "(from the baku repository) or pip install baku-client") from None
+        from baku.install import client_hint
+
+        raise ImportError(f"baku needs the client package (baku_client) for its protocol: {client_hint()}") from None
     sys.path.insert(0, str(_repo_client))
     import baku_client.protocol as _p
 

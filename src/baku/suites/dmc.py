@@ -38,7 +38,7 @@ from baku.suites.base import Suite, SuiteEnv, SuiteError, TaskInfo, register
 from baku.suites.dmc_tasks import (ACTION_REPEAT, HORIZON, MAX_ACTION_DIM, MAX_STATE_DIM, TASK_SETS, TASKS,
                                    canonical, instruction)
 
-INSTALL_HINT = "pip install 'baku[dmc]'  (dm_control==1.0.28 mujoco==3.3.0)"
+PACKAGES = "dm_control==1.0.28 mujoco==3.3.0"  # what the dmc extra brings
 VIEW = "pixels"
 
 
@@ -54,7 +54,9 @@ def _import_dm_control():
             from dm_control import suite
             from dm_control.suite import quadruped
     except ImportError as e:
-        raise SuiteError(f"DeepMind Control is not installed ({e}); {INSTALL_HINT}") from None
+        from baku.install import install_hint
+
+        raise SuiteError(f"DeepMind Control is not installed ({e}); {install_hint('dmc')}  ({PACKAGES})") from None
     if not hasattr(np, "in1d") and not getattr(quadruped.Physics, "_baku_patched", False):
         def _get_sensor_names(self, *sensor_types):
             try:

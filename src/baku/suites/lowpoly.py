@@ -41,8 +41,10 @@ def _meshoptimizer():
     try:
         import meshoptimizer
     except ImportError:
+        from baku.install import install_hint
+
         raise LowpolyUnavailable("the lowpoly render setting needs the meshoptimizer package: "
-                                 "pip install 'baku[metaworld]' (or pip install meshoptimizer)") from None
+                                 f"{install_hint('metaworld')} (or pip install meshoptimizer)") from None
     return meshoptimizer
 
 

@@ -39,7 +39,7 @@ MAX_PATH_LENGTH = 500  # Meta-World truncates at 500 steps and raises when stepp
 VIEW = "pixels"  # the image key of the third-person view, in datasets and observations
 BENCHMARK_SEED = 0  # metaworld.MT1(task, seed=...): Meta-World fixes none; fixed here so runs share variations
 N_VARIATIONS = 50  # metaworld._N_GOALS: train tasks per environment
-INSTALL_HINT = "pip install 'baku[metaworld]'  (metaworld==3.1.1 mujoco==3.3.0 packaging)"
+PACKAGES = "metaworld==3.1.1 mujoco==3.3.0 packaging"  # what the metaworld extra brings
 
 
 def _import_metaworld():
@@ -50,7 +50,9 @@ def _import_metaworld():
             from metaworld.env_dict import ALL_V3_ENVIRONMENTS
             import metaworld.policies as policies
     except ImportError as e:
-        raise SuiteError(f"Meta-World is not installed ({e}); {INSTALL_HINT}") from None
+        from baku.install import install_hint
+
+        raise SuiteError(f"Meta-World is not installed ({e}); {install_hint('metaworld')}  ({PACKAGES})") from None
     return ALL_V3_ENVIRONMENTS, policies
 
 

@@ -32,7 +32,9 @@ def _h5py():
     try:
         import h5py
     except ImportError:
-        raise DatasetError("reading HDF5 files needs h5py: pip install 'baku[libero]'") from None
+        from baku.install import install_hint
+
+        raise DatasetError(f"reading HDF5 files needs h5py: {install_hint('libero')}") from None
     return h5py
 
 

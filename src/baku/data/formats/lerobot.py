@@ -47,7 +47,9 @@ def _pa():
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:
-        raise DatasetError("LeRobot datasets need pyarrow: pip install 'baku[lerobot]'") from None
+        from baku.install import install_hint
+
+        raise DatasetError(f"LeRobot datasets need pyarrow: {install_hint('lerobot')}") from None
     return pa, pq
 
 
