@@ -149,7 +149,9 @@ class Suite(abc.ABC):
         """A ready environment for ``task`` rendering ``image_size`` square images (none if not ``images``)."""
 
     def resolve_tasks(self, spec: str | list[str]) -> list[str]:
-        """``"paper"`` / ``"mt10"`` / ``"a,b,c"`` / a list -> canonical task names, validated, in order."""
+        """``"paper"`` / ``"mt10"`` / ``"a,b,c"`` / a list -> canonical task names, validated, in order.
+
+        An item of a list may itself be a task set (``"libero_object,libero_spatial"``): it stands for its tasks."""
         sets = self.task_sets()
         if isinstance(spec, str):
             spec = spec.strip()
@@ -161,7 +163,7 @@ class Suite(abc.ABC):
         if not items:
             raise SuiteError(f"no tasks given; use a task set ({', '.join(sets)}) or a comma-separated list")
         out, unknown = [], []
-        for item in items:
+        for item in [t for i in items for t in (sets[i] if i in sets else [i])]:
             name = self.canonical(item)
             if name is None:
                 unknown.append(item)
