@@ -10,6 +10,10 @@
     # evaluate 50 episodes per task (one per fixed init state), sharded over N machines.
     python benchmarks/libero.py paper --data ~/LIBERO/datasets/libero_90 --suite libero_90 --dry-run
 
+    # Without the official files: baku's scripted experts -> collect -> import -> train -> evaluate, one
+    # resumable command (benchmarks/libero_local.py); --dry-run prints each stage's command and estimated time.
+    python benchmarks/libero.py local --out runs/libero-local --dry-run
+
 The smoke's demonstrations are not an expert's: each is a smooth random end-effector motion from a
 fresh placement, written by the same writer as `baku collect libero` (LIBERO's official layout), so the
 smoke measures the path and its costs, not success. Its success rate is expected to be 0.
@@ -34,16 +38,17 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 
-def _machine():
+def _sibling(name: str):
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("baku_bench_machine", _HERE / "machine.py")
+    spec = importlib.util.spec_from_file_location(f"baku_bench_{name}", _HERE / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
 
 
-load_info, machine_info, quiet_label = (getattr(_machine(), n) for n in ("load_info", "machine_info", "quiet_label"))
+load_info, machine_info, quiet_label = (getattr(_sibling("machine"), n) for n in ("load_info", "machine_info",
+                                                                                  "quiet_label"))
 
 BAKU = [sys.executable, "-m", "baku"]
 def record_official(path: Path, task: str, demos: int, steps: int, image_size: int = 128, seed: int = 0) -> dict:
@@ -176,6 +181,36 @@ def paper(args) -> None:
         subprocess.run(c, check=True)
 
 
+def local(args) -> None:
+    from baku.suites import get_suite
+
+    suite = get_suite("libero")
+    tasks = {t: suite.task(t).horizon for t in suite.resolve_tasks(args.tasks)}
+    helpers = {"load_info": load_info, "machine_info": machine_info, "quiet_label": quiet_label}
+    _sibling("libero_local").local(args, tasks, helpers)
+
+
+def add_local(sub) -> None:
+    ll = _sibling("libero_local")
+    q = sub.add_parser("local", help="scripted experts -> collect -> import -> train -> evaluate, one resumable "
+                                     "command (benchmarks/libero_local.py)")
+    q.add_argument("--tasks", default=ll.DEFAULT_TASKS, help="task sets or tasks, comma-separated (default: the 30 "
+                                                             "tasks of LIBERO-Object, -Spatial and -Goal)")
+    q.add_argument("--demos", type=int, default=50, help="expert demonstrations per task")
+    q.add_argument("--image-size", type=int, default=128)
+    q.add_argument("--render", default="lowpoly", choices=["benchmark", "fast", "lowpoly"],
+                   help="render setting of the demos and the evaluation (default lowpoly: the fastest measured, "
+                        "docs/libero.md)")
+    q.add_argument("--minutes", type=float, default=180, help="training budget per method (train.time_limit_min)")
+    q.add_argument("--methods", default="baku", help="baku, or any of baku,rt1,mtact (then `baku compare` trains "
+                                                     "all three at the same minutes)")
+    q.add_argument("--episodes", type=int, default=50, help="per task: 50 = one per fixed init state (the standard "
+                                                            "protocol)")
+    q.add_argument("--workers", type=int, default=2, help="collection and evaluation worker processes")
+    q.add_argument("--out", default="runs/libero-local")
+    q.add_argument("--dry-run", action="store_true", help="print the plan (commands, inputs, estimated times)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -199,10 +234,11 @@ def main() -> None:
     p.add_argument("--shards", type=int, default=1)
     p.add_argument("--work", default="runs/libero")
     p.add_argument("--dry-run", action="store_true", help="print the commands only")
+    add_local(sub)
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    smoke(args) if args.cmd == "smoke" else paper(args)
+    {"smoke": smoke, "paper": paper, "local": local}[args.cmd](args)
 
 
 if __name__ == "__main__":
