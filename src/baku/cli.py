@@ -4,7 +4,7 @@
 
 from __future__ import annotations
 
-import argparse
+import argparse  # noqa: F401  (build_parser returns an argparse.ArgumentParser)
 import importlib
 import sys
 
@@ -17,8 +17,10 @@ class UserError(Exception):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="baku", description="Train, evaluate and deploy BAKU multi-task policies.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    from baku.commands.options import Parser  # defaults shown in every command's help
+
+    parser = Parser(prog="baku", description="Train, evaluate and deploy BAKU multi-task policies.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for name in COMMANDS:
         try:
             mod = importlib.import_module(f"baku.commands.{name}")

@@ -254,6 +254,7 @@ def plan_training(dc: DemoConfig, out: Path, elapsed_s: float, tasks: list[str],
 
 def run_demo(dc: DemoConfig) -> dict:
     """Run every stage; returns the summary (also written to ``<out>/report/summary.json``)."""
+    from baku.commands.options import eval_workers
     from baku.data.store import EpisodeStore
     from baku.demo_report import summary_md
     from baku.eval.report import success_curve, training_curve, write_report
@@ -294,7 +295,7 @@ def run_demo(dc: DemoConfig) -> dict:
     policy = Policy.from_checkpoint(run_dir)
     if report.exists():
         shutil.rmtree(report)  # a re-run re-evaluates; stale videos would mislead
-    ecfg = EvalConfig(tasks=None, episodes=dc.episodes, workers=max(1, dc.workers), videos=dc.videos,
+    ecfg = EvalConfig(tasks=None, episodes=dc.episodes, workers=eval_workers(dc.workers), videos=dc.videos,
                       success=dc.success, out=str(report), progress=dc.progress)
     results = _stage("evaluate", timings, lambda: evaluate_policy(policy, ecfg))
     seen = seen_starts(EpisodeStore(data).episodes, results)

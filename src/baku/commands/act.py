@@ -15,12 +15,13 @@ from baku.cli import UserError
 
 def add_parser(sub) -> None:
     p = sub.add_parser("act", help="run a checkpoint on a recorded episode and compare with its actions")
-    p.add_argument("checkpoint")
-    p.add_argument("--dataset", required=True)
-    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("checkpoint", help="run folder (runs/latest: the newest run), checkpoint folder or "
+                                      "model.safetensors; with --runtime onnx also an export folder")
+    p.add_argument("--dataset", required=True, help="baku dataset holding the episode")
+    p.add_argument("--episode", type=int, default=0, help="index of the episode in the dataset")
     p.add_argument("--instruction", help="override the episode's instruction")
     p.add_argument("--steps", type=int, default=0, help="only the first N steps (0 = all)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the result as one line of JSON")
     from baku.export.runtime import add_runtime_args
     add_runtime_args(p)
     p.set_defaults(func=run)

@@ -6,6 +6,8 @@ from pathlib import Path
 
 
 def add_parser(sub) -> None:
+    from baku.commands.options import add_workers
+
     p = sub.add_parser("compare", help="train and evaluate BAKU, RT-1 and MT-ACT on one dataset (paper Table 1)",
                        description="Every method trains with the preset, the overrides, the same steps, batch and "
                        "seed, and is evaluated on the same seeds; each baseline adds the authors' settings "
@@ -17,7 +19,7 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="", help="output folder (default runs/compare-<preset>-<time>)")
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task")
     p.add_argument("--tasks", default=None, help="evaluate on these tasks (default: the training tasks)")
-    p.add_argument("--workers", type=int, default=1)
+    add_workers(p, what="for the evaluations")
     p.add_argument("--success", choices=["any", "last"], default="any", help="evaluation success rule")
     p.add_argument("--no-eval", action="store_true", help="train only (for suites without a simulator here)")
     p.set_defaults(func=run)
@@ -45,7 +47,9 @@ def run(args) -> int:
     extra = parse_sets(args.set)
     base = apply_overrides(preset(args.preset), list(args.overrides))
     out = Path(args.out or f"runs/compare-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
-    eval_kw = None if args.no_eval else {"tasks": args.tasks, "episodes": args.episodes, "workers": args.workers,
+    from baku.commands.options import eval_workers
+
+    eval_kw = None if args.no_eval else {"tasks": args.tasks, "episodes": args.episodes, "workers": eval_workers(args.workers, "compare"),
                                           "videos": 0, "success": args.success}
     res = run_compare(base, out, eval_kw, extra)
     print(markdown(res))

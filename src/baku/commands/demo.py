@@ -6,6 +6,7 @@ import argparse
 
 
 def add_parser(sub) -> None:
+    from baku.commands.options import add_workers
     from baku.config import MIN_IMAGE_SIZE
     from baku.demo import DEFAULT_DEMOS, DEFAULT_MINUTES, DEFAULT_STEPS, DemoConfig
     from baku.suites.metaworld_tasks import START_PROTOCOLS
@@ -18,7 +19,10 @@ def add_parser(sub) -> None:
                                    "allows, evaluate 10 episodes per task and write a report folder. The whole "
                                    "command keeps to "
                                    f"--minutes (default {DEFAULT_MINUTES:g}): a slower CPU trains fewer steps. "
-                                   "Re-running resumes.")
+                                   "Re-running resumes. Where training runs in fp32 (a CPU without native bf16) "
+                                   "it trains the paper's variant with the encoder at half width and the MLP "
+                                   "trunk (model.encoder_width=32 model.trunk=mlp); model.encoder_width=64 "
+                                   "model.trunk=gpt restores the paper's model.")
     p.add_argument("--out", default=d.out, help=f"output folder (default {d.out})")
     p.add_argument("--tasks", default=d.tasks, help=f"Meta-World tasks (default: {d.tasks})")
     p.add_argument("--demos", type=int, default=DEFAULT_DEMOS, help=f"demonstrations per task (default "
@@ -30,7 +34,7 @@ def add_parser(sub) -> None:
     p.add_argument("--steps", type=int, default=None,
                    help=f"a fixed number of training steps instead of the time budget (e.g. {DEFAULT_STEPS}; the "
                         "paper: 600000); reproducible across machines, unlike --minutes")
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="training batch size")
     p.add_argument("--image-size", type=int, default=d.image_size,
                    help=f"camera image side in pixels, for collection, training and evaluation (default "
                         f"{d.image_size}, the paper's; >= {MIN_IMAGE_SIZE})")
@@ -38,7 +42,7 @@ def add_parser(sub) -> None:
                    help=f"render setting of collection and evaluation (default {d.render}; lowpoly: meshes drawn "
                         "at about a tenth of their triangles, ~2x faster renders; see baku collect --help)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="evaluation episodes per task")
-    p.add_argument("--workers", type=int, default=d.workers, help="collection/evaluation worker processes")
+    add_workers(p, default=d.workers, what="for collection and evaluation (default: 2, or 1 on a 1-core machine)")
     p.add_argument("--videos", type=int, default=d.videos, help="videos per task")
     p.add_argument("--success", choices=["any", "last"], default=d.success,
                    help="evaluation success rule (see baku eval --help); last also reports any, from the same "
@@ -52,7 +56,7 @@ def add_parser(sub) -> None:
     p.add_argument("--after-success", choices=["expert", "hold"], default=d.after_success,
                    help=f"what those frames record: the expert's own actions or the hand held still (default "
                         f"{d.after_success}; see baku collect --help)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="print no progress bars")
     p.add_argument("overrides", nargs="*", help="extra training config overrides (section.key=value)")
     p.set_defaults(func=run)
 
@@ -63,10 +67,12 @@ def run(args: argparse.Namespace) -> int:
     from baku.suites.base import SuiteError
     from baku.suites.render import RenderBackendError
 
+    from baku.commands.options import processes
+
     minutes = args.minutes if args.minutes is not None else (0.0 if args.steps else DemoConfig.minutes)
     dc = DemoConfig(out=args.out, tasks=args.tasks, demos=args.demos, steps=args.steps or 0, minutes=minutes,
                     batch_size=args.batch_size, image_size=args.image_size, render=args.render,
-                    episodes=args.episodes, workers=args.workers, videos=args.videos, success=args.success,
+                    episodes=args.episodes, workers=processes(args.workers, "demo"), videos=args.videos, success=args.success,
                     starts=args.starts, tail=args.tail, after_success=args.after_success,
                     overrides=tuple(args.overrides), progress=not args.no_progress)
     try:

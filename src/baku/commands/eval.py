@@ -5,9 +5,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import textwrap
 
 
-class _EvalParser(argparse.ArgumentParser):
+from baku.commands.options import Parser, RawHelpFormatter
+
+
+class _EvalParser(Parser):
     """``baku eval``'s parser: ``merge`` as the first word hands the rest to the merge parser, so
     ``baku eval CHECKPOINT ...`` and ``baku eval merge ...`` (with its own --help) both work."""
 
@@ -19,32 +23,49 @@ class _EvalParser(argparse.ArgumentParser):
         return super().parse_known_args(args, namespace)
 
 
+SCORING = """how each suite is scored (episode k of a task starts from evaluation seed 1e9 + k):
+  metaworld  success rate; --success any (default): success at any step, the episode ends
+             there (Meta-World's own rule); --success last: success at the final step of the
+             full horizon (125 or 175 steps, the authors' eval script), reported with 'any'
+             from the same episodes. 10 episodes per task, as the paper.
+  libero     success rate: the task's BDDL goal reached at any step. 50 episodes per task,
+             one from each of the task's 50 fixed initial states (seed mod 50); 10 (the
+             paper's count) cover states 0-9.
+  dmc        normalized return = episode return / 1000 (dm_control's 1000 env steps, 500
+             policy steps; no success flag), with a 95% t interval. 10 episodes per task.
+"""
+
+
 def add_parser(sub) -> None:
     from baku.suites.metaworld_tasks import START_PROTOCOLS
 
-    p = sub.add_parser("eval", help="evaluate a checkpoint in its simulated suite (Meta-World, LIBERO)",
-                       description="Evaluate a checkpoint (run folder, checkpoint folder or model.safetensors) in "
-                                   "the suite it was trained on; writes a report folder. 'baku eval merge PARTS... "
-                                   "--out DIR' merges the parts of a sharded evaluation (--shard K/N) into one "
-                                   "report (see docs/evaluation.md).")
+    from baku.commands.options import add_workers
+
+    p = sub.add_parser("eval", help="evaluate a checkpoint in its simulated suite (Meta-World, LIBERO, DMC)",
+                       description=textwrap.fill(
+                           "Evaluate a checkpoint (run folder, checkpoint folder or model.safetensors) in the suite "
+                           "it was trained on (metaworld, libero or dmc); writes a report folder. 'baku eval merge "
+                           "PARTS... --out DIR' merges the parts of a sharded evaluation (--shard K/N) into one "
+                           "report (see docs/evaluation.md).", 78),
+                       epilog=SCORING, formatter_class=RawHelpFormatter)
     p.__class__ = _EvalParser
-    p.add_argument("checkpoint")
+    p.add_argument("checkpoint", help="run folder (runs/latest: the newest run), checkpoint folder or "
+                                      "model.safetensors")
     p.add_argument("--episodes", type=int, default=None,
                    help="episodes per task (default: the suite's protocol, Meta-World 10 as the paper, LIBERO 50: "
-                        "one per fixed initial state)")
+                        "one per fixed initial state, DMC 10)")
     p.add_argument("--tasks", default=None,
                    help="task set or comma-separated tasks (default: every task the checkpoint was trained on)")
     p.add_argument("--out", default=None, help="report folder (default: <checkpoint>/eval; shards: "
                                                "<checkpoint>/eval-shards)")
-    p.add_argument("--workers", type=int, default=1, help="env worker processes, each with its own renderer "
-                                                           "(0 = in this process)")
+    add_workers(p, what="LIBERO holds one env per process")
     p.add_argument("--envs", type=int, default=0, help="parallel envs in all (default: min(episodes, 10); LIBERO: "
                                                        "one per worker)")
     p.add_argument("--videos", type=int, default=2, help="episodes per task saved as MP4 (state policies: "
                                                          "only these episodes render)")
     p.add_argument("--video-size", type=int, default=128, help="a state policy's video frames, pixels per side")
     p.add_argument("--horizon", type=int, default=0, help="episode length for every task (default: per task, "
-                                                          "Meta-World 125 or 175)")
+                                                          "Meta-World 125 or 175, LIBERO 220 to 520, DMC 500)")
     p.add_argument("--success", choices=["any", "last"], default="any",
                    help="any: success at any step ends the episode as a success (default, Meta-World's own "
                         "rule); last: success at the final step of the full horizon (the authors' eval script). "
@@ -79,7 +100,7 @@ def add_parser(sub) -> None:
     add_runtime_args(p)
     p.set_defaults(func=run)
 
-    m = argparse.ArgumentParser(prog="baku eval merge",
+    m = Parser(prog="baku eval merge",
                                 description="Merge the parts of a sharded evaluation (baku eval CKPT --shard K/N) "
                                             "into the report an unsharded run writes. Checks that every part comes "
                                             "from the same checkpoint (weights hash) and settings and that every "
@@ -123,12 +144,15 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(e)) from None
     ck = resolve(args.checkpoint)
     out = Path(args.out) if args.out else ck / ("eval-shards" if shard else "eval")
+    from baku.commands.options import eval_workers
+
+    workers = eval_workers(args.workers)  # worker processes besides this one (0: envs in this process)
     if args.runtime == "torch":
         policy = Policy.from_checkpoint(ck)
     else:  # ONNX Runtime threads: as the runner picks torch's (1 beside render workers)
         from baku.export.runtime import policy_from_args
-        policy = policy_from_args(args, threads=args.threads or (1 if args.workers else 0))
-    cfg = EvalConfig(tasks=args.tasks, episodes=args.episodes, workers=args.workers, envs=args.envs,
+        policy = policy_from_args(args, threads=args.threads or (1 if workers else 0))
+    cfg = EvalConfig(tasks=args.tasks, episodes=args.episodes, workers=workers, envs=args.envs,
                      horizon=args.horizon, success=args.success, videos=args.videos, seed_offset=args.seed_offset,
                      video_size=args.video_size,
                      threads=args.threads, out=str(out), progress=not args.no_progress, ensemble=args.ensemble,

@@ -6,6 +6,8 @@ import argparse
 
 
 def add_parser(sub) -> None:
+    from baku.experts.train import DEFAULT_BUDGETS  # numpy only
+
     p = sub.add_parser("experts", help="train RL experts per task (DMC) for demonstration collection",
                        description="Train one n-step DDPG expert per DeepMind Control task on states (docs/dmc.md). "
                                    "Resumable: re-run the same command to continue from the last checkpoint.")
@@ -14,21 +16,21 @@ def add_parser(sub) -> None:
                                                     "comma-separated list, e.g. cartpole_swingup,reacher_easy")
     p.add_argument("--out", default="experts/dmc", help="experts folder (one sub-folder per task)")
     p.add_argument("--budget", type=int, default=0,
-                   help="env steps per task (dm_control steps, 2 per policy step); 0 = the per-task defaults of "
-                        "baku.experts.train.DEFAULT_BUDGETS")
+                   help="env steps per task (dm_control steps, 2 per policy step); 0 = each task's default: "
+                        + ", ".join(f"{t} {n:,}" for t, n in DEFAULT_BUDGETS.items()))
     p.add_argument("--budgets", default="", help="per-task env steps, e.g. cartpole_swingup=100000,reacher_easy=50000")
     p.add_argument("--jobs", type=int, default=1, help="tasks trained at once, one process each (1 torch thread)")
     p.add_argument("--eval-every", type=int, default=10_000, help="env steps between evaluations and checkpoints")
-    p.add_argument("--eval-episodes", type=int, default=5)
+    p.add_argument("--eval-episodes", type=int, default=5, help="episodes of each evaluation")
     p.add_argument("--seed-steps", type=int, default=4000, help="env steps of uniform random actions first")
     p.add_argument("--hidden", type=int, default=256, help="MLP width of actor and critics")
-    p.add_argument("--batch", type=int, default=256)
-    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--batch", type=int, default=256, help="replay batch size of each update")
+    p.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate of actor and critics")
     p.add_argument("--update-every", type=int, default=1, help="policy steps per update (2 halves the compute)")
     p.add_argument("--keep", choices=["last", "best"], default="last",
                    help="the expert is the last actor (as DrQ-v2's demos) or the best-evaluated one")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the networks and the exploration noise (every task)")
+    p.add_argument("--no-progress", action="store_true", help="print no progress bars")
     p.set_defaults(func=run)
 
 

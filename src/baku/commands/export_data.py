@@ -7,12 +7,14 @@
 
 from __future__ import annotations
 
-import argparse
+import argparse  # noqa: F401  (parse_known_args overrides argparse's)
+import textwrap
 
 from baku.cli import UserError
+from baku.commands.options import Parser, RawHelpFormatter
 
 
-class _ExportParser(argparse.ArgumentParser):
+class _ExportParser(Parser):
     """``baku export``'s parser: ``lerobot`` as the first word exports a dataset; anything else is a
     checkpoint to export as a policy (``baku.commands.export_policy``), with its own arguments."""
 
@@ -28,11 +30,15 @@ def add_parser(sub) -> None:
     from baku.commands import export_policy
 
     p = sub.add_parser("export", help="export a dataset (lerobot) or a policy (CHECKPOINT --format onnx)",
-                       description="'baku export lerobot DATASET --out DST': a baku dataset as LeRobot v3.0. "
-                                   "'baku export CHECKPOINT --format onnx --out DIR': a policy as an ONNX graph "
-                                   "with its metadata (see 'baku export CHECKPOINT --help' and docs/deploy.md).")
+                       description=textwrap.fill(
+                           "Two forms. 'baku export lerobot DATASET --out DST': a baku dataset as a LeRobot v3.0 "
+                           "dataset folder (the options right below). 'baku export CHECKPOINT --format onnx --out "
+                           "DIR': a policy as an ONNX graph with its metadata (its options follow the LeRobot ones; "
+                           "docs/deploy.md).", 78),
+                       formatter_class=RawHelpFormatter)
     p.__class__ = _ExportParser
-    p.add_argument("format", choices=["lerobot"])
+    p.add_argument("format", choices=["lerobot"], help="lerobot: export a dataset (to export a policy, name its "
+                                                       "CHECKPOINT here instead: see below)")
     p.add_argument("dataset", help="baku dataset folder")
     p.add_argument("--out", required=True, help="folder to create (must not exist)")
     p.add_argument("--image-format", choices=["video", "png"], default="video",
@@ -42,11 +48,11 @@ def add_parser(sub) -> None:
     p.add_argument("--fps", type=float, default=0, help="frame rate (default: the dataset's)")
     p.add_argument("--robot-type", help="robot_type written into meta/info.json")
     p.set_defaults(func=run)
-    pp = argparse.ArgumentParser(prog="baku export", description=export_policy.__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    pp = Parser(prog="baku export", description=export_policy.DESCRIPTION, formatter_class=RawHelpFormatter)
     export_policy.add_arguments(pp)
     pp.set_defaults(func=export_policy.run, command="export")
     p.policy_parser = pp
+    p.epilog = "ONNX policy export (baku export CHECKPOINT --format onnx --out DIR):\n\n" + pp.format_help()
 
 
 def run(args) -> int:

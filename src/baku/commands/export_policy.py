@@ -23,9 +23,18 @@ import json
 from baku.cli import UserError
 
 
+DESCRIPTION = """A checkpoint's policy network as one ONNX graph (model.onnx) with its metadata
+(baku_export.json), checked against PyTorch before the command returns:
+
+  baku export runs/latest --format onnx --out exports/mw        # dynamic batch
+  baku export RUN --format onnx --out exports/xarm --batch 1    # batch fixed at 1
+  baku export RUN --format onnx --out exports/mw-int8 --quantize int8"""
+
+
 def add_arguments(p) -> None:
-    p.add_argument("checkpoint", help="run folder, checkpoint folder or model.safetensors")
-    p.add_argument("--format", choices=["onnx"], default="onnx", help="export format (onnx)")
+    p.add_argument("checkpoint", help="run folder (runs/latest: the newest run), checkpoint folder or "
+                                      "model.safetensors")
+    p.add_argument("--format", choices=["onnx"], default="onnx", help="export format")
     p.add_argument("--out", required=True, help="folder to create (must not exist or be empty)")
     p.add_argument("--batch", type=int, default=0, help="fix the batch size at N (default 0: dynamic batch)")
     p.add_argument("--deterministic", action="store_true",

@@ -8,7 +8,8 @@ from pathlib import Path
 
 def add_parser(sub) -> None:
     p = sub.add_parser("info", help="describe a dataset, run directory or checkpoint")
-    p.add_argument("path")
+    p.add_argument("path", help="a dataset folder, a run folder (runs/latest: the newest run), a checkpoint folder "
+                                "or a model.safetensors file")
     p.add_argument("--json", action="store_true", help="print machine-readable JSON")
     p.set_defaults(func=run)
 

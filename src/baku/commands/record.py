@@ -31,7 +31,7 @@ def add_parser(sub) -> None:
     p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for each action before holding")
     p.add_argument("--jpeg-quality", type=int, default=0, help="send camera frames as JPEG of this quality (0 = raw)")
     p.add_argument("--instruction", help="override the instruction sent to the policy")
-    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--episodes", type=int, default=10, help="episodes to run")
     p.add_argument("--max-steps", type=int, default=60, help="steps per episode at the policy rate")
     p.add_argument("--task", action="append", help="task name or instruction (repeat; default: random per episode)")
     p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=None,
@@ -39,7 +39,7 @@ def add_parser(sub) -> None:
     p.add_argument("--cameras", help="comma-separated cameras (sim: front,side,top,wrist)")
     p.add_argument("--image-size", type=int, default=0, help="sim camera resolution (default 128)")
     p.add_argument("--only-success", action="store_true", help="keep only successful episodes")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed (scripted controller, task draws, sim)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)
 

@@ -24,7 +24,7 @@ def add_parser(sub) -> None:
     p.add_argument("checkpoint", help="run folder, checkpoint folder or model.safetensors")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 opens it to the network)")
-    p.add_argument("--port", type=int, default=8765, help="TCP port (0 = any free port; default 8765)")
+    p.add_argument("--port", type=int, default=8765, help="TCP port (0 = any free port)")
     p.add_argument("--token", help="shared secret clients must send (default: $BAKU_SERVE_TOKEN, else none)")
     p.add_argument("--token-file", help="read the shared secret from this file")
     p.add_argument("--tls-cert", help="serve TLS (wss://) with this PEM certificate (chain); needs --tls-key")

@@ -7,10 +7,11 @@ from baku.cli import UserError
 
 def add_parser(sub) -> None:
     p = sub.add_parser("synth", help="write a small synthetic multi-task dataset")
-    p.add_argument("out")
-    p.add_argument("--episodes-per-task", type=int, default=20)
-    p.add_argument("--image-size", type=int, default=32)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("out", help="dataset folder to create (must not exist)")
+    p.add_argument("--episodes-per-task", type=int, default=20, metavar="N",
+                   help="episodes for each of the two instructions")
+    p.add_argument("--image-size", type=int, default=32, metavar="N", help="square camera images, pixels per side")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the episodes")
     p.set_defaults(func=run)
 
 

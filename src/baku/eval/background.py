@@ -34,11 +34,13 @@ class BackgroundEval:
 
     def maybe_start(self, step: int, checkpoint: str | os.PathLike) -> bool:
         """Start evaluating ``checkpoint`` if ``step`` is a multiple of ``every`` and none is running."""
+        from baku.commands.options import cli_workers  # workers as EvalConfig counts them -> --workers
+
         if self.every <= 0 or step % self.every or self.running:
             return False
         self._out = self.run_dir / "evals" / f"step_{step:08d}"
         cmd = [sys.executable, "-m", "baku", "eval", str(checkpoint), "--episodes", str(self.episodes),
-               "--videos", str(self.videos), "--workers", str(self.workers), "--threads", "1", "--out",
+               "--videos", str(self.videos), "--workers", str(cli_workers(self.workers)), "--threads", "1", "--out",
                str(self._out), "--success", self.success, "--no-progress", "--json"]
         if self.tasks:
             cmd += ["--tasks", self.tasks]

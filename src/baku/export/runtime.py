@@ -143,7 +143,7 @@ class OnnxBackend:
 def add_runtime_args(p) -> None:
     """``--runtime`` and ``--export-dir`` for the commands that run a policy (eval, serve, act)."""
     p.add_argument("--runtime", choices=list(RUNTIMES), default="torch",
-                   help="inference runtime: torch (PyTorch eager, default) or onnx (ONNX Runtime; exports the "
+                   help="inference runtime: torch (PyTorch eager) or onnx (ONNX Runtime; exports the "
                         "checkpoint first; serve and act also take an export folder as CHECKPOINT; needs the onnx "
                         "extra)")
     p.add_argument("--export-dir", default=None, metavar="DIR",
