@@ -108,3 +108,34 @@ def test_progress_without_a_limit_counts_to_the_step_total(toy_dataset, tmp_path
     loop.train(cfg)
     err = capsys.readouterr().err
     assert "/30" in err and "left=" not in err
+
+
+def test_ablation_rows_trained_to_their_minutes_are_reused_with_their_evaluation(toy_dataset, tmp_path,
+                                                                                simulated_clock, monkeypatch):
+    """A row stopped by train.time_limit_min is finished (a resumed run would train nothing): a re-run of
+    ``baku ablate`` / ``baku compare`` neither trains it again nor evaluates it again."""
+    import baku.eval.runner as runner
+    from baku.ablate import run_group
+
+    calls = []
+
+    def fake_eval(path, out=None, **kw):  # writes what evaluate_checkpoint writes, without a simulator
+        calls.append(str(path))
+        res = {"mean": {"rate": 0.5, "ci95": [0.1, 0.9], "episodes": 2}, "success_rule": "any"}
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(res))
+        return res
+
+    monkeypatch.setattr(runner, "evaluate_checkpoint", fake_eval)
+    base = apply_overrides(preset("tiny"), [f"data.path={toy_dataset}", "train.steps=200", *TINY,
+                                            "train.time_limit_min=0.5"])
+    out = tmp_path / "abl"
+    first = run_group("film", base, out, {"episodes": 2}, log=lambda *a: None)
+    steps = [trained_steps(r["run"]) for r in first["rows"]]
+    assert all(0 < s < 200 for s in steps) and calls == [r["run"] for r in first["rows"]]
+    calls.clear()
+    logs: list[str] = []
+    again = run_group("film", base, out, {"episodes": 2}, log=logs.append)
+    assert calls == [] and sum("reusing" in line for line in logs) == 2, logs
+    assert [trained_steps(r["run"]) for r in again["rows"]] == steps
+    assert [r["train_s"] for r in again["rows"]] == [r["train_s"] for r in first["rows"]]

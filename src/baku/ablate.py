@@ -109,18 +109,18 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print,
             f"{row.overrides or '(base)'}{f' eval {row.eval}' if row.eval else ''}")
         key = json.dumps({**to_dict(cfg), "train": {**to_dict(cfg)["train"], "run_name": ""}}, sort_keys=True)
         run_dir = out / f"{group}-{i}"
-        done = trained_steps(run_dir)
+        done, finished = trained_steps(run_dir), trained_out(run_dir, cfg)
         t0 = time.time()
         if key in trained:  # differs from an earlier row only in evaluation: the same weights
             run_dir, train_s = trained[key]
-            done = trained_steps(run_dir)
+            done, finished = trained_steps(run_dir), trained_out(run_dir, cfg)
             log(f"[ablate {group}] evaluating {run_dir} (trained for an earlier row)")
         else:
-            if done < cfg.train.steps:  # a re-run of the same command resumes: finished rows are kept
+            if not finished:  # a re-run of the same command resumes: finished rows are kept
                 train(cfg, resume=str(run_dir) if done else None)
             else:
                 log(f"[ablate {group}] {run_dir} already trained to step {done}; reusing it")
-            train_s = time.time() - t0 if done < cfg.train.steps else _previous(prev, i, "train_s", 0.0)
+            train_s = time.time() - t0 if not finished else _previous(prev, i, "train_s", 0.0)
             trained[key] = (run_dir, train_s)
         entry = {"label": row.label, "overrides": row.overrides, "eval": row.eval, "run": str(run_dir),
                  "train_s": round(train_s, 1), "paper": row.paper[col] if col is not None else None}
@@ -129,7 +129,7 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print,
 
             ev_dir = out / f"{group}-{i}-eval"
             rule = eval_kw.get("success", "any")
-            res = json.loads((ev_dir / "results.json").read_text()) if done >= cfg.train.steps and (
+            res = json.loads((ev_dir / "results.json").read_text()) if finished and (
                 ev_dir / "results.json").exists() else None
             reusable = res is not None and (res.get("metric") == "normalized_return"  # DMC: no success rule
                                             or res.get("success_rule", "any") == rule)
@@ -144,6 +144,18 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print,
         (out / f"ablation_{group}.json").write_text(json.dumps(results, indent=2))
     (out / f"ablation_{group}.md").write_text(markdown(results))
     return results
+
+
+def trained_out(run_dir: Path, cfg: Config) -> bool:
+    """The run has its whole budget: train.steps, or train.time_limit_min of training clock (``train_s``, continued
+    across resumes), after which a resumed run trains nothing. Its evaluation can then be reused."""
+    from baku.train.checkpoint import trained_steps
+    from baku.train.logger import last_logged
+
+    done = trained_steps(run_dir)
+    limit_s = cfg.train.time_limit_min * 60.0
+    return done >= cfg.train.steps or (done > 0 and limit_s > 0
+                                       and last_logged(Path(run_dir) / "log.jsonl", "train_s") >= limit_s - 1.0)
 
 
 def _previous(prev: dict, i: int, key: str, default):
