@@ -5,8 +5,8 @@
         --out benchmarks/results/quickstart_busy.json                                 # one competing process
 
 What runs: in a fresh folder, with this checkout's ``.venv/bin`` first on PATH (what ``source
-.venv/bin/activate`` does), each command of ``QUICKSTART`` below through ``bash -c`` (so ``runs/tiny-*/``
-globs as in a shell). These are the Quickstart's first lines, the ones that need nothing but baku
+.venv/bin/activate`` does), each command of ``QUICKSTART`` below through ``bash -c``, as a shell runs it
+(``runs/latest`` is the run ``baku train`` just made). These are the Quickstart's first lines, the ones that need nothing but baku
 (tests/test_quickstart_bench.py checks that each stands verbatim in README's Quickstart block); the
 later lines need downloaded data (``baku import libero path/to/libero_10/``), a simulator collection
 or hours of training and are not a first minute. Start-up rows beside them:
@@ -45,8 +45,8 @@ ROOT = Path(__file__).resolve().parents[1]
 QUICKSTART = [
     "baku synth data/toy",
     "baku train tiny data.path=data/toy",
-    "baku info runs/tiny-*/",
-    "baku act runs/tiny-*/ --dataset data/toy --episode 0",
+    "baku info runs/latest",
+    "baku act runs/latest --dataset data/toy --episode 0",
 ]
 STARTUP = [
     ("import torch", 'python -c "import torch"'),

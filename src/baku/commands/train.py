@@ -12,10 +12,13 @@ from baku.config import PRESETS, apply_overrides, from_dict, preset, to_dict
 def add_parser(sub) -> None:
     p = sub.add_parser("train", help="train a policy on a dataset",
                        description="Train a BAKU policy. Presets: " + ", ".join(sorted(PRESETS)) +
-                       ". Overrides are dotted keys, e.g. data.path=D train.steps=2000 model.head=gmm.")
+                       ". Overrides are dotted keys, e.g. data.path=D train.steps=2000 model.head=gmm. Each run "
+                       "is a folder train.out_dir/NAME (runs/ by default); train.out_dir/latest points at the "
+                       "newest one, so 'baku info runs/latest' and 'baku eval runs/latest' need no name.")
     p.add_argument("preset", nargs="?", help="config preset (not needed with --resume)")
     p.add_argument("overrides", nargs="*", help="section.key=value overrides")
-    p.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped run from its latest checkpoint")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped run from its latest checkpoint "
+                                                        "(runs/latest: the newest run)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.set_defaults(func=run)
 
@@ -58,7 +61,9 @@ def _get(d: dict, dotted: str):
 def run(args) -> int:
     overrides = list(args.overrides)
     if args.resume:
-        run_dir = Path(args.resume)
+        from baku.train.latest import follow
+
+        run_dir = follow(args.resume)  # runs/latest -> the run it points at
         if not (run_dir / "config.json").exists():
             raise UserError(f"{run_dir}: not a run directory (no config.json)")
         if args.preset and "=" not in args.preset:

@@ -77,8 +77,11 @@ def save_checkpoint(run_dir: Path, step: int, model_sd: dict, meta: dict, optimi
 
 
 def resolve(path: str | os.PathLike) -> Path:
-    """A run folder, a checkpoint folder or a model.safetensors file -> the checkpoint folder."""
-    p = Path(path)
+    """A run folder (``runs/latest`` too), a checkpoint folder or a model.safetensors file -> the checkpoint
+    folder."""
+    from baku.train.latest import follow
+
+    p = follow(path)
     if p.is_file() and p.name == MODEL_FILE:
         return p.parent
     if (p / MODEL_FILE).exists():

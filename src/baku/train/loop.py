@@ -25,7 +25,7 @@ from baku import kernels
 from baku.config import Config, ConfigError, dumps, from_dict  # noqa: F401
 from baku.models.arch import check_arch
 from baku.train import checkpoint as ckpt
-from baku.train import init_from, rng
+from baku.train import init_from, latest, rng
 from baku.train.build import build, fingerprint
 from baku.train.contention import governor_for, loader_worker_pids
 from baku.train.loader import BatchStream
@@ -124,7 +124,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     ``max_steps``: stop after this step (checkpointing) even if ``train.steps`` is larger (for tests/pausing)."""
     rank, world, device = _dist_setup(cfg.train.device, cfg.train.batch_size)
     if resume is not None:  # the caller passes the run's saved config (plus any overrides)
-        run_dir = Path(resume)
+        run_dir = latest.follow(resume)  # runs/latest -> the run it points at
         if not (run_dir / "config.json").exists():
             raise ckpt.CheckpointError(f"{run_dir}: not a run directory (no config.json)")
         if (run_dir / "checkpoints" / "latest").exists():  # before config.json is rewritten
@@ -153,6 +153,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     if rank == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(dumps(cfg))
+        latest.update(run_dir)  # OUT_DIR/latest -> this run
     # Pre-train -> fine-tune: after the model and the new data's statistics, before pre-fit and optimizer.
     resuming = resume is not None and (run_dir / "checkpoints" / "latest").exists()
     init_from.apply(model, cfg, built.meta, run_dir, resuming, rank)
