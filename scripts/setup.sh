@@ -26,6 +26,8 @@ fi
 [ -x "$VENV/bin/python" ] || { echo "[setup] creating $VENV"; $PY -m venv "$VENV"; }
 PIP="$VENV/bin/python -m pip --disable-pip-version-check -q"
 stamp="$VENV/.baku-setup"
+# Build metadata left by the former distribution names (baku, baku-client): pip would list them as installed.
+rm -rf src/baku.egg-info clients/python/baku_client.egg-info
 want="$(cat pyproject.toml clients/python/pyproject.toml 2>/dev/null | sha256sum | cut -c1-16) $EXTRAS"
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
   echo "[setup] environment up to date ($VENV)"
@@ -38,7 +40,7 @@ fi
 for old in baku baku-client; do
   if $PIP show "$old" >/dev/null 2>&1; then
     echo "[setup] removing the former distribution name $old"
-    $PIP uninstall -y "$old"
+    $PIP uninstall -y "$old" || echo "[setup] could not remove $old; remove it by hand if 'import baku' fails"
   fi
 done
 echo "[setup] installing baku-policy[$EXTRAS] and baku-policy-client"

@@ -1,7 +1,7 @@
 """The documented installs, into scratch virtual environments, offline, from a copy of this tree.
 
-- the published form: wheels of ``baku-policy`` and ``baku-policy-client``; ``pip install baku-policy``
-  must resolve the client from the wheels (it is a declared dependency);
+- the published form: wheels of ``baku-policy`` and ``baku-policy-client``, installed side by side, with
+  baku's declared requirement on the client met (``pip check``);
 - a source checkout: ``pip install -e clients/python -e ".[lerobot]"`` in one command (README's form).
 
 Each venv sees the test environment's packages (torch and the rest) through a ``.pth`` line, so pip only
@@ -84,9 +84,13 @@ def test_wheels_and_a_source_checkout_install_offline_and_import(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert {p.name.split("-")[0] for p in wheels.glob("*.whl")} == {"baku_policy", "baku_policy_client"}
 
-    # Published: the client comes in as baku's dependency.
+    # Published: the two wheels, and baku's declared requirement on the client met (pip check). The wheels are
+    # named as files: the test environment's own baku-policy, seen through the .pth, would satisfy the name.
     py = _venv(tmp_path / "wheel-env")
-    _pip(py, "--find-links", str(wheels), DIST, cwd=tmp_path)
+    _pip(py, "--no-deps", "--force-reinstall", *map(str, sorted(wheels.glob("*.whl"))), cwd=tmp_path)
+    check = subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "check"], env=ENV,
+                           capture_output=True, text=True, timeout=120)
+    assert "baku-policy" not in check.stdout + check.stderr, check.stdout[-2000:]
     out = _promises(py, cwd=tmp_path)
     assert out["kind"] == "wheel" and str(tmp_path / "wheel-env") in out["baku"]
     assert str(tmp_path / "wheel-env") in out["client"]
