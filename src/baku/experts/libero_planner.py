@@ -80,6 +80,7 @@ class LiberoExpert:
         self._down = m  # the reset orientation: gripper pointing down, fingers closing along its x axis (world y)
         self._base_yaw = _yaw_of(m[:, 0])
         self._yaw = 0.0
+        self.orient: np.ndarray | None = None
         self._grip = OPEN
         self._script = self._run()
 
@@ -148,9 +149,7 @@ class LiberoExpert:
     def _action(self, target: np.ndarray, gain: float = 1.5, speed: float = 1.0) -> np.ndarray:
         """The OSC_POSE action toward grip-site position ``target`` at the current yaw and gripper."""
         dpos = np.clip(gain * (np.asarray(target) - self.scene.eef_pos()) / POS_SCALE, -speed, speed)
-        c, s = np.cos(self._yaw), np.sin(self._yaw)
-        want = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ self._down
-        rel = want @ self.scene.eef_mat().T
+        rel = self._want() @ self.scene.eef_mat().T
         angle = np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1))
         if angle < 1e-6:
             drot = np.zeros(3)
@@ -194,10 +193,16 @@ class LiberoExpert:
         for _ in range(steps):
             yield self._action(hold)
 
-    def _yaw_error(self) -> float:
+    def _want(self) -> np.ndarray:
+        """float[3, 3]: the grip site orientation the controller steers to: ``orient`` when a skill set one
+        (a horizontal hand for a drawer handle), else the reset pose turned by ``_yaw`` about world z."""
+        if self.orient is not None:
+            return self.orient
         c, s = np.cos(self._yaw), np.sin(self._yaw)
-        want = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ self._down
-        rel = want @ self.scene.eef_mat().T
+        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ self._down
+
+    def _yaw_error(self) -> float:
+        rel = self._want() @ self.scene.eef_mat().T
         return float(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1)))
 
     def yaw_for(self, direction: np.ndarray) -> float:

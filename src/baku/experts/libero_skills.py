@@ -44,6 +44,7 @@ def pick(ex: LiberoExpert, obj: str) -> Actions:
     """Grasp ``obj`` from above and lift it clear of its surroundings; True if it is held."""
     sc = ex.scene
     point, yaw, kind = grasp_pose(ex, obj)
+    ex.note(f"pick {obj}: approach {kind} grasp at {np.round(point, 3)}")
     above = point + np.array([0, 0, 0.10])
     ex._grip = OPEN
     ok = yield from ex.move(above, tol=0.02, yaw=yaw, max_steps=120)
