@@ -133,7 +133,7 @@ def plan(args, tasks: dict[str, int], cores: int, rate: dict) -> list[dict]:
     steps = sum(args.demos * ASSUMED["demo_frac_of_horizon"] * h for h in tasks.values())
     stages.append({"name": "import", "cmd": baku + ["import", "libero", str(p["demos"]), "--out", str(p["data"])],
                    "needs": f"{p['demos']}/<task>_demo.hdf5", "output": str(p["data"]),
-                   "done": (p["data"] / "info.json").exists(), "why": "the dataset exists",
+                   "done": (p["data"] / "index.json").exists(), "why": "the dataset exists",
                    "estimate_s": 5 + steps / rate["import_steps_per_s"],
                    "basis": f"~{steps:.0f} recorded steps at {rate['import_steps_per_s']:.0f} steps/s"})
     budget = [f"data.path={p['data']}", f"train.time_limit_min={args.minutes:g}", f"model.image_size={args.image_size}"]

@@ -7,10 +7,13 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from baku.data.store import DatasetWriter, Episode
 from baku.eval.stats import wilson
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "libero_local.py"
@@ -76,8 +79,9 @@ def fake_outputs(out: Path, methods=("baku",)):
     (out / "demos" / "expert_success.json").write_text(json.dumps({"tasks": {
         t1: {"attempts": 12, "successes": 10, "status": "complete"},
         t2: {"attempts": 30, "successes": 4, "status": "short: 4/10 within 30 attempts"}}}))
-    (out / "data").mkdir()
-    (out / "data" / "info.json").write_text("{}")
+    with DatasetWriter(out / "data", meta={"suite": "libero"}) as w:  # a real (tiny) dataset: its own completion marker
+        w.add(Episode(actions=np.zeros((3, 7), np.float32), instruction="put the bowl on the plate", task=t1,
+                      images={"agentview": np.zeros((3, 8, 8, 3), np.uint8)}))
     ev = {t1: {"successes": 20, "episodes": 50, "rate": 0.4, "ci95": list(wilson(20, 50))},
           t2: {"successes": 0, "episodes": 50, "rate": 0.0, "ci95": list(wilson(0, 50))}}
     if methods == ("baku",):
@@ -145,5 +149,6 @@ def test_stages_run_in_order_and_a_short_collection_goes_on(ll, tmp_path, capsys
     assert json.loads((tmp_path / "local_stages.json").read_text()) == {"collect": 7, "import": 7, "train": 7,
                                                                       "eval": 7}
     with pytest.raises(SystemExit, match="import failed"):
-        (tmp_path / "data" / "info.json").unlink()
+        shutil.rmtree(tmp_path / "data")
         ll.local(args_for(tmp_path), TASKS, HELPERS, run=lambda cmd: 2)
+
