@@ -204,6 +204,9 @@ def add_local(sub) -> None:
     q.add_argument("--minutes", type=float, default=180, help="training budget per method (train.time_limit_min)")
     q.add_argument("--methods", default="baku", help="baku, or any of baku,rt1,mtact (then `baku compare` trains "
                                                      "all three at the same minutes)")
+    q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a training override for `baku train` / `baku compare` (repeatable), e.g. "
+                        "model.encoder_width=32; recorded in the plan and the report")
     q.add_argument("--episodes", type=int, default=50, help="per task: 50 = one per fixed init state (the standard "
                                                             "protocol)")
     q.add_argument("--workers", type=int, default=2, help="collection and evaluation worker processes")

@@ -66,6 +66,15 @@ def paths(out: Path) -> dict:
             "json": out / "local.json"}
 
 
+def overrides(args) -> list[str]:
+    """``--set KEY=VALUE`` training overrides (baku config keys), passed to `baku train` / `baku compare` as given."""
+    sets = list(getattr(args, "set", None) or [])
+    bad = [s for s in sets if "=" not in s or s.startswith("=")]
+    if bad:
+        raise SystemExit(f"--set takes KEY=VALUE (got {', '.join(map(repr, bad))})")
+    return sets
+
+
 def _q(cmd: list[str]) -> str:
     return " ".join(shlex.quote(c) for c in cmd)
 
@@ -136,7 +145,8 @@ def plan(args, tasks: dict[str, int], cores: int, rate: dict) -> list[dict]:
                    "done": (p["data"] / "index.json").exists(), "why": "the dataset exists",
                    "estimate_s": 5 + steps / rate["import_steps_per_s"],
                    "basis": f"~{steps:.0f} recorded steps at {rate['import_steps_per_s']:.0f} steps/s"})
-    budget = [f"data.path={p['data']}", f"train.time_limit_min={args.minutes:g}", f"model.image_size={args.image_size}"]
+    budget = [f"data.path={p['data']}", f"train.time_limit_min={args.minutes:g}", f"model.image_size={args.image_size}",
+              *overrides(args)]
     eval_s = sum(args.episodes * (r["reset_s"] + h * (1 / r["env_steps_per_s"] + rate["policy_s"]))
                  for h in tasks.values()) / par + r["build_s"] * len(tasks) / par
     eval_basis = (f"at most: every episode to its horizon at {r['env_steps_per_s']} env steps/s + "
@@ -277,7 +287,9 @@ def report(args, tasks: list[str], stages: list[dict], spent: dict, env: dict) -
     lines, rows = table(tasks, expert_summary(p["demos"]), method_results(p, methods), methods)
     head = [f"LIBERO end to end on {env['machine']['cpu']} ({env['load']['label']}): {len(tasks)} tasks, "
             f"{args.demos} expert demos each at {args.image_size} px, render `{args.render}`, "
-            f"{args.minutes:g} min training per method, {args.episodes} evaluation episodes per task "
+            f"{args.minutes:g} min training per method"
+            + (f" ({' '.join(overrides(args))})" if overrides(args) else "")
+            + f", {args.episodes} evaluation episodes per task "
             "(one per fixed init state). Expert: demos kept / attempts of baku's scripted planners "
             "(expert_success.json); methods: success rate; 95% Wilson intervals.", ""]
     stage_lines = ["", "| stage | seconds | command |", "|---|---|---|"]

@@ -152,3 +152,12 @@ def test_stages_run_in_order_and_a_short_collection_goes_on(ll, tmp_path, capsys
         shutil.rmtree(tmp_path / "data")
         ll.local(args_for(tmp_path), TASKS, HELPERS, run=lambda cmd: 2)
 
+
+def test_set_overrides_reach_the_train_and_compare_commands(ll, tmp_path, capsys):
+    sets = ["model.encoder_width=32", "model.trunk=mlp"]
+    ll.local(args_for(tmp_path, dry_run=True, set=sets), TASKS, HELPERS, run=never)
+    assert "train.time_limit_min=30 model.image_size=128 model.encoder_width=32 model.trunk=mlp" in capsys.readouterr().out
+    ll.local(args_for(tmp_path, dry_run=True, set=sets, methods="baku,rt1"), TASKS, HELPERS, run=never)
+    assert "model.encoder_width=32 model.trunk=mlp --episodes 50" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        ll.local(args_for(tmp_path, dry_run=True, set=["model.trunk"]), TASKS, HELPERS, run=never)
