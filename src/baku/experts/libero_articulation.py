@@ -89,6 +89,7 @@ def facing(direction: np.ndarray) -> np.ndarray:
 def articulate(ex: LiberoExpert, name: str, how: str) -> Actions:
     """``Open`` / ``Close`` of a drawer (a slide joint): pull it out by its handle, or push it shut."""
     from baku.experts.libero_planner import CLOSED, OPEN
+    from baku.experts.libero_skills import transit
 
     sc = ex.scene
     joints = sc.joints(name)
@@ -109,24 +110,25 @@ def articulate(ex: LiberoExpert, name: str, how: str) -> Actions:
     out = travel if how == "open" else -travel  # the drawer's front faces out of the cabinet
     handle = _handle(ex, joint, out)
     ex.note(f"{how} {name}: {joint} from {q0:.3f} to {goal:.3f}, handle at {np.round(handle, 3)}")
-    lift = np.r_[sc.eef_pos()[:2], max(sc.eef_pos()[2], handle[2] + 0.1)]
     if how == "open":
         ex.orient = facing(-out)
         ex._grip = OPEN
         pre = handle + 0.10 * out
-        ok = yield from ex.path([lift, np.r_[pre[:2], lift[2]], pre], tol=0.03, final_tol=0.01)
+        ok = yield from transit(ex, pre)
         ok = ok and (yield from ex.move(handle + 0.005 * out, tol=0.008, max_steps=50, speed=0.5))
         yield from ex.gripper(CLOSED, steps=8)
         end = sc.eef_pos() + (dist + 0.01) * travel
         yield from ex.move(end, tol=0.008, max_steps=90, speed=0.5, settle_rot=False)
         yield from ex.gripper(OPEN, steps=6)
-        yield from ex.move(sc.eef_pos() + 0.06 * out, tol=0.02, max_steps=30, settle_rot=False)
+        # Clear the handle and the cabinet with the hand still horizontal, then turn it down in free space.
+        yield from ex.move(sc.eef_pos() + 0.08 * out, tol=0.02, max_steps=30, settle_rot=False)
+        yield from ex.move(sc.eef_pos() + [0, 0, 0.06], tol=0.02, max_steps=30, settle_rot=False)
         ex.orient = None
-        yield from ex.move(sc.eef_pos() + [0, 0, 0.08], tol=0.03, max_steps=40, settle_rot=False)
+        yield from ex.move(sc.eef_pos(), tol=0.03, max_steps=40)
     else:  # push the front shut with the closed hand pointing down
         ex._grip = CLOSED
         pre = handle + 0.06 * out
-        ok = yield from ex.path([lift, np.r_[pre[:2], lift[2]], pre], tol=0.03, final_tol=0.01)
+        ok = yield from transit(ex, pre)
         end = handle - (dist + 0.01) * out
         yield from ex.move(end, tol=0.008, max_steps=90, speed=0.5, settle_rot=False)
         yield from ex.move(sc.eef_pos() + 0.06 * out, tol=0.02, max_steps=30, settle_rot=False)

@@ -206,8 +206,14 @@ class LiberoExpert:
         return float(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1)))
 
     def yaw_for(self, direction: np.ndarray) -> float:
-        """The yaw (relative to the reset pose) that closes the fingers along ``direction``."""
-        return (_yaw_of(direction) - self._base_yaw + np.pi / 2) % np.pi - np.pi / 2
+        """The yaw (relative to the reset pose) that closes the fingers along ``direction``: of the two that do
+        (the hand is symmetric), the one nearer the hand's yaw now, so the wrist never winds towards its limit."""
+        yaw = (_yaw_of(direction) - self._base_yaw + np.pi / 2) % np.pi - np.pi / 2
+        x = self.scene.eef_mat()[:, 0]
+        now = float(np.arctan2(x[1], x[0])) - (self._base_yaw if abs(x[2]) < 0.7 else 0.0)
+        now = (now + np.pi) % (2 * np.pi) - np.pi
+        other = yaw - np.pi if yaw > 0 else yaw + np.pi
+        return yaw if abs(yaw - now) <= abs(other - now) + 0.3 else other
 
     def shape(self, name: str) -> Shape:
         return self.scene.shape(name)

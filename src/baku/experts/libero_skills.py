@@ -12,10 +12,12 @@ import numpy as np
 
 from baku.experts.libero_planner import CLOSED, FINGER_SPAN, OPEN, Actions, LiberoExpert
 
+HAND_RADIUS = 0.11  # the hand's body reaches this far around the grip site (its long side, along the fingers)
 LIFT_MARGIN = 0.05  # clearance kept between a carried object's bottom and what it passes over
-RIM_INSET = float(__import__("os").environ.get("RI", 0.008))  # a rim grasp centres this far inside the rim's edge
-RIM_DEPTH = float(__import__("os").environ.get("RD", 0.015))  # and this far below the top
-CARRY_SPEED = float(__import__("os").environ.get("CS", 0.7))  # |action| limit while carrying: faster swings shake thin-walled objects loose
+RIM_INSET = 0.008  # a rim grasp centres this far inside the rim's edge
+RIM_DEPTH = 0.015  # and this far below the top
+CARRY_SPEED = 0.7  # |action| limit while carrying: faster swings shake thin-walled objects loose
+FLAT_HEIGHT = 0.03  # objects lower than this and wider than the hand are pushed, not carried
 MAX_EEF_Z = 1.45  # above this the arm nears the end of its reach over the table
 
 
@@ -37,7 +39,27 @@ def grasp_pose(ex: LiberoExpert, obj: str) -> tuple[np.ndarray, float, str]:
     top = pts[pts[:, 2] > s.zmax - 0.01]
     reach = float(((top[:, :2] - s.center[:2]) @ d).max())
     point = s.center[:2] + (reach - RIM_INSET) * d
-    return np.r_[point, s.zmax - RIM_DEPTH], ex.yaw_for(d), "rim"
+    return np.r_[point, s.zmax - min(RIM_DEPTH, 0.4 * s.height)], ex.yaw_for(d), "rim"
+
+
+def clear_height(ex: LiberoExpert, a: np.ndarray, b: np.ndarray, carried: str | None = None,
+                 below: float = 0.0) -> float:
+    """The grip-site height at which the hand (and ``below`` metres of carried object under the grip site)
+    passes over everything between ``a`` and ``b`` (float[2]): the hand's body reaches HAND_RADIUS around it."""
+    exclude = (carried,) if carried else ()
+    top = max(height_at(ex, a + f * (b - a), HAND_RADIUS, exclude) for f in np.linspace(0, 1, 5))
+    return min(top + LIFT_MARGIN + below, MAX_EEF_Z)
+
+
+def transit(ex: LiberoExpert, target: np.ndarray, carried: str | None = None, below: float = 0.0,
+            speed: float = 1.0, final_tol: float = 0.01) -> Actions:
+    """Go to ``target`` (float[3]) up, across above everything in the way, and down; True if it got there."""
+    here = ex.scene.eef_pos()
+    z = max(clear_height(ex, here[:2], target[:2], carried, below), target[2])
+    if np.linalg.norm(here[:2] - target[:2]) < 0.03:
+        return (yield from ex.move(target, tol=final_tol, max_steps=80, speed=speed))
+    return (yield from ex.path([np.r_[here[:2], max(z, here[2])], np.r_[target[:2], z], target],
+                               speed=speed, final_tol=final_tol))
 
 
 def pick(ex: LiberoExpert, obj: str) -> Actions:
@@ -47,7 +69,8 @@ def pick(ex: LiberoExpert, obj: str) -> Actions:
     ex.note(f"pick {obj}: approach {kind} grasp at {np.round(point, 3)}")
     above = point + np.array([0, 0, 0.10])
     ex._grip = OPEN
-    ok = yield from ex.move(above, tol=0.02, yaw=yaw, max_steps=120)
+    ex._yaw = yaw
+    ok = yield from transit(ex, above, final_tol=0.02)
     point, yaw, kind = grasp_pose(ex, obj)  # again from close by: the object may have settled or been nudged
     ex.note(f"pick {obj}: {kind} grasp at {np.round(point, 3)} yaw {yaw:.2f}")
     above = point + np.array([0, 0, 0.10])
@@ -111,6 +134,9 @@ def pick_place(ex: LiberoExpert, obj: str, target: str, inside: bool) -> Actions
             ok = yield from articulate(ex, target, "open")
             if not ok:
                 return False
+    s = sc.shape(obj)
+    if min(s.extent) > FINGER_SPAN and s.height < FLAT_HEIGHT and sc.is_site(target) and not inside:
+        return (yield from push(ex, obj, target))  # a plate: too wide to grasp, too low to grasp by its rim
     held = yield from pick(ex, obj)
     if not held:
         return False
@@ -120,15 +146,8 @@ def pick_place(ex: LiberoExpert, obj: str, target: str, inside: bool) -> Actions
     below = start[2] - s.zmin  # grip site above the object's bottom
     carried = sc.body_pos(obj) - start
     offset = carried[:2]
-    radius = 0.5 * float(np.hypot(*s.extent))
-    corridor = max(height_at(ex, start[:2], radius, (obj,)), height_at(ex, xy, radius, (obj,)),
-                   height_at(ex, (start[:2] + xy) / 2, radius, (obj,)))
-    travel_z = min(max(corridor + LIFT_MARGIN, release_z + 0.03) + below, MAX_EEF_Z)
-    goal_xy = xy - offset
-    ex.note(f"place {obj} on/in {target}: body to {np.round(xy, 3)}, release bottom at {release_z:.3f}, "
-            f"travel {travel_z:.3f}")
-    ok = yield from ex.path([np.r_[start[:2], travel_z], np.r_[goal_xy, travel_z],
-                             np.r_[goal_xy, release_z + below]], speed=CARRY_SPEED)
+    ex.note(f"place {obj} on/in {target}: body to {np.round(xy, 3)}, release bottom at {release_z:.3f}")
+    ok = yield from transit(ex, np.r_[xy - offset, release_z + below], carried=obj, below=below, speed=CARRY_SPEED)
     if np.linalg.norm(sc.body_pos(obj) - sc.eef_pos() - carried) > 0.03:
         ex.note(f"place {obj}: dropped on the way")
         return False
@@ -136,6 +155,36 @@ def pick_place(ex: LiberoExpert, obj: str, target: str, inside: bool) -> Actions
     up = sc.eef_pos() + np.array([0, 0, 0.08])
     yield from ex.move(up, tol=0.02, max_steps=30, settle_rot=False)
     return ok
+
+
+def push(ex: LiberoExpert, obj: str, region: str, max_pushes: int = 3) -> Actions:
+    """``On(obj, region)`` for a flat object wider than the hand: push it across the table with the closed
+    hand from the side away from the region, re-aiming after each stroke; True once its body is in the region."""
+    sc = ex.scene
+    goal = sc.site_frame(region)[0][:2]
+    ex._grip = CLOSED
+    for k in range(max_pushes):
+        s = sc.shape(obj)
+        here = sc.body_pos(obj)[:2]
+        gap = goal - here
+        dist = float(np.linalg.norm(gap))
+        if dist < 0.01:
+            return True
+        v = gap / dist
+        reach = float(((sc.points(sc.geoms(obj))[:, :2] - s.center[:2]) @ -v).max())
+        start = s.center[:2] - (reach + 0.03) * v
+        low = s.zmin + 0.022  # the finger tips reach ~1 cm below the grip site: keep them off the table
+        ex.note(f"push {obj} toward {region}: stroke {k + 1}, {dist:.3f} m along {np.round(v, 2)}")
+        ex._yaw = ex.yaw_for(np.array([-v[1], v[0]]))  # fingers across the stroke: the hand's narrow side leads
+        ok = yield from transit(ex, np.r_[start, low])
+        if not ok:
+            ex.note(f"push {obj}: start not reached (eef {np.round(sc.eef_pos(), 3)}, start {np.round(start, 3)})")
+            return False
+        yield from ex.move(np.r_[start + (dist + 0.03) * v, low], tol=0.01, max_steps=80, speed=0.5, settle_rot=False)
+        yield from ex.move(sc.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=30, settle_rot=False)
+        if ex._holds(["on", obj, region]):
+            return True
+    return ex._holds(["on", obj, region])
 
 
 def articulate(ex: LiberoExpert, name: str, how: str) -> Actions:
