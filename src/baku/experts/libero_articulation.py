@@ -78,11 +78,12 @@ def _handle(ex: LiberoExpert, joint: str, out: np.ndarray) -> np.ndarray:
     return np.mean([sc.sim.data.geom_xpos[g] for g in near], axis=0)
 
 
-def facing(direction: np.ndarray) -> np.ndarray:
+def facing(direction: np.ndarray, vertical: bool = True) -> np.ndarray:
     """float[3, 3]: a grip-site orientation pointing the hand along horizontal ``direction`` with the fingers
-    closing vertically (the grip site's x axis is the fingers' axis, its z axis the pointing direction)."""
+    closing vertically (``vertical``) or horizontally (the grip site's x axis is the fingers' axis, its z axis
+    the pointing direction). The hand's long side runs along the fingers."""
     z = np.r_[direction[:2], 0.0] / (np.linalg.norm(direction[:2]) + 1e-9)
-    x = np.array([0.0, 0.0, 1.0])
+    x = np.array([0.0, 0.0, 1.0]) if vertical else np.cross(np.array([0.0, 0.0, 1.0]), z)
     return np.stack([x, np.cross(z, x), z], axis=1)
 
 
@@ -125,11 +126,15 @@ def articulate(ex: LiberoExpert, name: str, how: str) -> Actions:
         yield from ex.move(sc.eef_pos() + [0, 0, 0.06], tol=0.02, max_steps=30, settle_rot=False)
         ex.orient = None
         yield from ex.move(sc.eef_pos(), tol=0.03, max_steps=40)
-    else:  # push the front shut with the closed hand pointing down
+    else:  # push the handle in with the closed fingertips leading, the hand horizontal: a hand pointing down
+        # would meet the cabinet's frame above the drawer before the drawer is shut
+        ex.orient = facing(-out)
         ex._grip = CLOSED
         pre = handle + 0.06 * out
         ok = yield from transit(ex, pre)
-        end = handle - (dist + 0.01) * out
+        end = handle - (dist + 0.015) * out
         yield from ex.move(end, tol=0.008, max_steps=90, speed=0.5, settle_rot=False)
-        yield from ex.move(sc.eef_pos() + 0.06 * out, tol=0.02, max_steps=30, settle_rot=False)
+        yield from ex.move(sc.eef_pos() + 0.08 * out, tol=0.02, max_steps=30, settle_rot=False)
+        yield from ex.move(sc.eef_pos() + [0, 0, 0.06], tol=0.02, max_steps=30, settle_rot=False)
+        ex.orient = None
     return ok

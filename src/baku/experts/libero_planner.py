@@ -79,6 +79,7 @@ class LiberoExpert:
         m = self.scene.eef_mat()
         self._down = m  # the reset orientation: gripper pointing down, fingers closing along its x axis (world y)
         self._base_yaw = _yaw_of(m[:, 0])
+        self._base_angle = float(np.arctan2(m[1, 0], m[0, 0]))
         self._yaw = 0.0
         self.orient: np.ndarray | None = None
         self._grip = OPEN
@@ -206,14 +207,16 @@ class LiberoExpert:
         return float(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1)))
 
     def yaw_for(self, direction: np.ndarray) -> float:
-        """The yaw (relative to the reset pose) that closes the fingers along ``direction``: of the two that do
-        (the hand is symmetric), the one nearer the hand's yaw now, so the wrist never winds towards its limit."""
+        """The yaw (relative to the reset pose) that closes the fingers along ``direction``: in [-pi/2, pi/2)
+        (the hand is symmetric), or the equivalent half a turn away where that is much nearer the hand's yaw
+        now and still within reach of the wrist."""
         yaw = (_yaw_of(direction) - self._base_yaw + np.pi / 2) % np.pi - np.pi / 2
         x = self.scene.eef_mat()[:, 0]
-        now = float(np.arctan2(x[1], x[0])) - (self._base_yaw if abs(x[2]) < 0.7 else 0.0)
-        now = (now + np.pi) % (2 * np.pi) - np.pi
+        if abs(x[2]) > 0.7:  # the hand is horizontal (a drawer skill): its yaw is not defined
+            return yaw
+        now = (float(np.arctan2(x[1], x[0])) - self._base_angle + np.pi) % (2 * np.pi) - np.pi
         other = yaw - np.pi if yaw > 0 else yaw + np.pi
-        return yaw if abs(yaw - now) <= abs(other - now) + 0.3 else other
+        return other if abs(other) < 2.2 and abs(other - now) + 0.5 < abs(yaw - now) else yaw
 
     def shape(self, name: str) -> Shape:
         return self.scene.shape(name)
