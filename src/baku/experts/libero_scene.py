@@ -156,11 +156,12 @@ class Scene:
         return best
 
     def table_height(self) -> float:
+        """The surface the scene stands on: the table's top, or the floor (0) in LIBERO's floor scenes."""
         m = self.model
         for i in range(m.nsite):
             if m.site_id2name(i) == "table_top":
                 return float(self.sim.data.site_xpos[i][2])
-        return 0.9
+        return 0.0
 
     # --- region sites ------------------------------------------------------------------------
     def site(self, name: str):

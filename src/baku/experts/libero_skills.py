@@ -18,7 +18,7 @@ RIM_INSET = 0.008  # a rim grasp centres this far inside the rim's edge
 RIM_DEPTH = 0.015  # and this far below the top
 CARRY_SPEED = 0.7  # |action| limit while carrying: faster swings shake thin-walled objects loose
 FLAT_HEIGHT = 0.03  # objects lower than this and wider than the hand are pushed, not carried
-MAX_EEF_Z = 1.45  # above this the arm nears the end of its reach over the table
+MAX_EEF_ABOVE_BASE = 0.55  # higher than this over its base the arm nears the end of its reach
 
 
 def grasp_pose(ex: LiberoExpert, obj: str) -> tuple[np.ndarray, float, str]:
@@ -48,7 +48,7 @@ def clear_height(ex: LiberoExpert, a: np.ndarray, b: np.ndarray, carried: str | 
     passes over everything between ``a`` and ``b`` (float[2]): the hand's body reaches HAND_RADIUS around it."""
     exclude = (carried,) if carried else ()
     top = max(height_at(ex, a + f * (b - a), HAND_RADIUS, exclude) for f in np.linspace(0, 1, 5))
-    return min(top + LIFT_MARGIN + below, MAX_EEF_Z)
+    return min(top + LIFT_MARGIN + below, ex.scene.robot_base()[2] + MAX_EEF_ABOVE_BASE)
 
 
 def transit(ex: LiberoExpert, target: np.ndarray, carried: str | None = None, below: float = 0.0,
