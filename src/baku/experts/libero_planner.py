@@ -25,6 +25,7 @@ from baku.suites.base import SuiteError
 POS_SCALE, ROT_SCALE = 0.05, 0.5  # OSC_POSE output limits: an action of 1 asks for 5 cm / 0.5 rad
 OPEN, CLOSED = -1.0, 1.0
 FINGER_SPAN = 0.075  # widest object the open gripper closes around, with margin (fully open ~0.08 m)
+STALL_STEPS, STALL_M = 10, 0.002  # a move that gains less than 2 mm in 10 steps is blocked
 SUPPORTED = ("in", "on", "open", "close", "turnon", "turnoff")
 
 Actions = Iterator[np.ndarray]
@@ -117,7 +118,9 @@ class LiberoExpert:
                     ok = yield from skills.articulate(self, args[0], pred)
                 else:
                     ok = yield from skills.turn(self, args[0], pred)
-                if ok and (yield from self.settle(goal)):
+                # The goal decides, not the skill's own report: a release that stopped short of its height
+                # (the object met the basket's floor first) may have done the job, and a retry would undo it.
+                if (yield from self.settle(goal)):
                     break
                 if self.failure is not None and self.failure.startswith("fatal"):
                     break
@@ -170,10 +173,14 @@ class LiberoExpert:
         target = np.asarray(target, dtype=float)
         if yaw is not None:
             self._yaw = yaw
+        trail: list[float] = []
         for _ in range(max_steps):
-            close = np.linalg.norm(target - self.scene.eef_pos()) < tol
-            if close and (not settle_rot or self._yaw_error() < 0.05):
+            gap = float(np.linalg.norm(target - self.scene.eef_pos()))
+            if gap < tol and (not settle_rot or self._yaw_error() < 0.05):
                 return True
+            trail.append(gap)
+            if len(trail) > STALL_STEPS and trail[-STALL_STEPS - 1] - gap < STALL_M and self._yaw_error() < 0.1:
+                return False  # blocked (an object met its support first, a drawer at its end): stop pushing
             yield self._action(target, speed=speed)
         return bool(np.linalg.norm(target - self.scene.eef_pos()) < 2 * tol)
 
