@@ -257,6 +257,15 @@ def _clock(t: float) -> str:
     return time.strftime("%a %H:%M", time.localtime(t))
 
 
+def add_stage_seconds(out: Path, name: str, secs: float) -> dict:
+    """Add ``secs`` to stage ``name`` in OUT/local_stages.json (seconds of every stage, summed over calls)."""
+    f = out / "local_stages.json"
+    times = json.loads(f.read_text()) if f.exists() else {}
+    times[name] = round(times.get(name, 0.0) + secs, 1)
+    f.write_text(json.dumps(times, indent=1))
+    return times
+
+
 def run_stages(args, stages: list[dict], tasks: dict, run, now) -> dict:
     """Run the stages not done, in order, with each one's estimate and ETA; returns name -> seconds (this call)."""
     p, spent = paths(args.out), {}
@@ -269,6 +278,7 @@ def run_stages(args, stages: list[dict], tasks: dict, run, now) -> dict:
               f"all stages ETA {_clock(t0 + rest)}\n$ {_q(s['cmd'])}", flush=True)
         rc = run(s["cmd"])
         spent[s["name"]] = now() - t0
+        add_stage_seconds(Path(args.out), s["name"], spent[s["name"]])  # now: a later stage may fail or be stopped
         print(f"[{i}/{len(stages)}] {s['name']}: exit {rc} after {duration(spent[s['name']])}", flush=True)
         # baku collect exits 1 when a task ended short or unsupported; the others go on to training.
         if rc and not (s["name"] == "collect" and set(tasks) <= set(expert_summary(p["demos"]))):
@@ -280,10 +290,8 @@ def report(args, tasks: list[str], stages: list[dict], spent: dict, env: dict) -
     """Write OUT/local.md and OUT/local.json (the table, the commands, stage times, machine, load); returns the JSON."""
     p = paths(args.out)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    times_f = Path(args.out) / "local_stages.json"
+    times_f = Path(args.out) / "local_stages.json"  # run_stages adds each stage's seconds as it ends
     times = json.loads(times_f.read_text()) if times_f.exists() else {}
-    times.update({k: round(v, 1) for k, v in spent.items()})  # seconds of every stage, over resumed calls
-    times_f.write_text(json.dumps(times, indent=1))
     lines, rows = table(tasks, expert_summary(p["demos"]), method_results(p, methods), methods)
     head = [f"LIBERO end to end on {env['machine']['cpu']} ({env['load']['label']}): {len(tasks)} tasks, "
             f"{args.demos} expert demos each at {args.image_size} px, render `{args.render}`, "

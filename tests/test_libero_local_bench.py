@@ -161,3 +161,22 @@ def test_set_overrides_reach_the_train_and_compare_commands(ll, tmp_path, capsys
     assert "model.encoder_width=32 model.trunk=mlp --episodes 50" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="KEY=VALUE"):
         ll.local(args_for(tmp_path, dry_run=True, set=["model.trunk"]), TASKS, HELPERS, run=never)
+
+
+def test_stage_seconds_are_kept_when_a_later_stage_fails_and_summed_over_calls(ll, tmp_path):
+    clock = iter(range(0, 10000, 5))
+
+    def run(cmd):  # collect and import succeed, train fails: the first call stops there
+        if cmd[3] == "collect":
+            fake_outputs(tmp_path)
+            shutil.rmtree(tmp_path / "data")
+            shutil.rmtree(tmp_path / "runs")
+        return 2 if cmd[3] == "train" else 0
+
+    with pytest.raises(SystemExit, match="train failed"):
+        ll.local(args_for(tmp_path), TASKS, HELPERS, run=run, now=lambda: float(next(clock)))
+    stages = tmp_path / "local_stages.json"
+    assert json.loads(stages.read_text()) == {"collect": 5, "import": 5, "train": 5}
+    with pytest.raises(SystemExit, match="train failed"):  # resumed: collect done; import again (no dataset)
+        ll.local(args_for(tmp_path), TASKS, HELPERS, run=run, now=lambda: float(next(clock)))
+    assert json.loads(stages.read_text()) == {"collect": 5, "import": 10, "train": 10}
