@@ -84,7 +84,7 @@ def test_missing_dm_control_names_the_extra(monkeypatch):
     from baku.suites import dmc
 
     monkeypatch.setitem(sys.modules, "dm_control", None)  # import dm_control -> ImportError
-    with pytest.raises(SuiteError, match=r"baku\[dmc\].*dm_control==1.0.28"):
+    with pytest.raises(SuiteError, match=r"\.\[dmc\].*dm_control==1.0.28"):
         dmc._import_dm_control()
 
 

@@ -116,13 +116,13 @@ def test_missing_goal_dataset_is_one_clear_error(goal_checkpoints, tmp_path, cap
         evaluate_checkpoint(ckpts["goal"], episodes=1, workers=0, videos=0, horizon=2, progress=False,
                             dataset=str(gone))
     assert str(ckpts["goal"]) in str(e.value) and str(gone) in str(e.value) and "\n" not in str(e.value)
-    assert main(["eval", str(ckpts["goal"]), "--dataset", str(gone), "--episodes", "1", "--workers", "0",
+    assert main(["eval", str(ckpts["goal"]), "--dataset", str(gone), "--episodes", "1", "--workers", "1",
                  "--out", str(tmp_path / "r1"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--dataset" in err and str(ckpts["goal"]) in err and "Traceback" not in err and len(err.splitlines()) == 1
     # a dataset that moved: --dataset points eval at its new place
     moved = shutil.copytree(data, tmp_path / "demos-copy")
-    assert main(["eval", str(ckpts["goal"]), "--dataset", str(moved), "--episodes", "1", "--workers", "0",
+    assert main(["eval", str(ckpts["goal"]), "--dataset", str(moved), "--episodes", "1", "--workers", "1",
                  "--horizon", "2", "--videos", "0", "--out", str(tmp_path / "r2"), "--no-progress", "--json"]) == 0
     saved = json.loads((tmp_path / "r2" / "results.json").read_text())
     assert saved["goals"]["dataset"] == str(moved)
