@@ -104,7 +104,8 @@ class LiberoExpert:
         return bool(self.scene.env._eval_predicate(goal))
 
     def _run(self) -> Actions:
-        from baku.experts import libero_skills as skills
+        from baku.experts.libero_articulation import articulate, turn
+        from baku.experts.libero_skills import pick_place
 
         yield from self.wait_still()
         for goal in self.goals:
@@ -113,11 +114,11 @@ class LiberoExpert:
             pred, *args = goal
             for attempt in range(self.max_retries + 1):
                 if pred in ("in", "on"):
-                    ok = yield from skills.pick_place(self, args[0], args[1], inside=pred == "in")
+                    yield from pick_place(self, args[0], args[1], inside=pred == "in")
                 elif pred in ("open", "close"):
-                    ok = yield from skills.articulate(self, args[0], pred)
+                    yield from articulate(self, args[0], pred)
                 else:
-                    ok = yield from skills.turn(self, args[0], pred)
+                    yield from turn(self, args[0], pred)
                 # The goal decides, not the skill's own report: a release that stopped short of its height
                 # (the object met the basket's floor first) may have done the job, and a retry would undo it.
                 if (yield from self.settle(goal)):

@@ -47,10 +47,9 @@ class Scene:
         self.robot = env.robots[0]
         m = self.model
         self._children: dict[int, list[int]] = {}
+        self._geoms: dict[tuple, list[int]] = {}
         for b in range(1, m.nbody):
             self._children.setdefault(int(m.body_parentid[b]), []).append(b)
-        self._finger_geoms = [g for g in (self.robot.gripper.important_geoms["left_fingerpad"]
-                                          + self.robot.gripper.important_geoms["right_fingerpad"])]
 
     # --- the robot ---------------------------------------------------------------------------
     def eef_pos(self) -> np.ndarray:
@@ -64,19 +63,6 @@ class Scene:
     def robot_base(self) -> np.ndarray:
         """float[3]: the robot's base (root body)."""
         return self.sim.data.body_xpos[self.model.body_name2id(self.robot.robot_model.root_body)].copy()
-
-    def gripper_opening(self) -> float:
-        """Distance between the two finger joints (0 closed, ~0.08 fully open)."""
-        q = self.sim.data.qpos[self.robot._ref_gripper_joint_pos_indexes]
-        return float(abs(q[0] - q[1]))
-
-    def grasping(self, name: str) -> bool:
-        """Both finger pads touch object ``name``."""
-        return bool(self.env._check_grasp(gripper=self.robot.gripper, object_geoms=self.object(name)))
-
-    def touching(self, name: str) -> bool:
-        """Any finger pad touches object ``name``."""
-        return bool(self.env.check_contact(self._finger_geoms, self.object(name)))
 
     # --- objects -------------------------------------------------------------------------------
     def object(self, name: str):
@@ -102,10 +88,13 @@ class Scene:
 
     def geoms(self, name: str, bodies: list[int] | None = None) -> list[int]:
         """Collision geoms of object ``name`` (or of the given bodies)."""
-        m = self.model
-        ids = set(bodies if bodies is not None else self._bodies(self.body_id(name)))
-        return [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) in ids
-                and (m.geom_contype[g] or m.geom_conaffinity[g])]
+        key = (name, tuple(bodies) if bodies is not None else None)
+        if key not in self._geoms:  # fixed for the attempt (a Scene per reset); asked often
+            m = self.model
+            ids = set(bodies if bodies is not None else self._bodies(self.body_id(name)))
+            self._geoms[key] = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) in ids
+                                and (m.geom_contype[g] or m.geom_conaffinity[g])]
+        return self._geoms[key]
 
     def points(self, geoms: list[int]) -> np.ndarray:
         """float[N, 3]: the corners of the geoms' boxes (meshes: their vertices), in world."""
@@ -141,19 +130,6 @@ class Scene:
         zmin, zmax = float(pts[:, 2].min()), float(pts[:, 2].max())
         return Shape(np.r_[center_xy, (zmin + zmax) / 2], axes, (float(hi[0] - lo[0]), float(hi[1] - lo[1])),
                      zmin, zmax)
-
-    def top_near(self, xy: np.ndarray, radius: float, exclude: tuple[str, ...] = ()) -> float:
-        """The highest collision point of any object or fixture within ``radius`` of ``xy`` (table height if none)."""
-        best = self.table_height()
-        for name in list(self.env.objects_dict) + list(self.env.fixtures_dict):
-            if name in exclude:
-                continue
-            pts = self.points(self.geoms(name))
-            if len(pts):
-                near = np.linalg.norm(pts[:, :2] - xy, axis=1) < radius
-                if near.any():
-                    best = max(best, float(pts[near, 2].max()))
-        return best
 
     def table_height(self) -> float:
         """The surface the scene stands on: the table's top, or the floor (0) in LIBERO's floor scenes."""

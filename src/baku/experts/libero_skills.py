@@ -125,7 +125,7 @@ def height_at(ex: LiberoExpert, xy: np.ndarray, radius: float, exclude: tuple[st
 
 def pick_place(ex: LiberoExpert, obj: str, target: str, inside: bool) -> Actions:
     """``On`` / ``In``: carry ``obj`` over ``target`` (an object or a region site) and release it there."""
-    from baku.experts.libero_articulation import container_joint
+    from baku.experts.libero_articulation import articulate, container_joint
 
     sc = ex.scene
     if inside and sc.is_site(target):
@@ -185,15 +185,3 @@ def push(ex: LiberoExpert, obj: str, region: str, max_pushes: int = 3) -> Action
         if ex._holds(["on", obj, region]):
             return True
     return ex._holds(["on", obj, region])
-
-
-def articulate(ex: LiberoExpert, name: str, how: str) -> Actions:
-    from baku.experts.libero_articulation import articulate as _articulate
-
-    return (yield from _articulate(ex, name, how))
-
-
-def turn(ex: LiberoExpert, name: str, how: str) -> Actions:
-    from baku.experts.libero_articulation import turn as _turn
-
-    return (yield from _turn(ex, name, how))
