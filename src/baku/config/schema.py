@@ -41,7 +41,7 @@ class DataConfig:
     action_norm: Literal["minmax", "meanstd", "identity"] = "minmax"
     """Action normalization: min/max to [-1, 1] (matches the tanh MLP head), mean/std, or none. The
     reference uses none for LIBERO, Meta-World and DMC (their actions already lie in [-1, 1]) and min/max
-    to [0, 1] for xArm; min/max works for any robot's action range (README, "differs on purpose":
+    to [0, 1] for xArm; min/max works for any robot's action range (docs/training.md, "differs from the authors' code":
     identity for actions and state gave 0.31 against 0.82 on MT10 state)."""
     lowdim_norm: Literal["minmax", "meanstd", "identity"] = "meanstd"
     """Normalization of proprio/state inputs (the reference: none for LIBERO, Meta-World, DMC; min/max for
@@ -143,7 +143,7 @@ class ModelConfig:
     vqbet_vqvae_steps: int = 3000
     """VQ-BeT: VQ-VAE pre-training steps (a cached stage, reused across runs and resumes). The reference
     trains 2001 epochs of batch 2048 (26k steps on MT10 x 35 demos, ~660k on LIBERO-90: hours on a CPU);
-    from 3,000 to 4,000 steps the reconstruction error fell only 1.3% (README, "differs on purpose")."""
+    from 3,000 to 4,000 steps the reconstruction error fell only 1.3% (docs/training.md, "differs from the authors' code")."""
     vqbet_vqvae_batch: int = 2048
     """VQ-BeT: VQ-VAE pre-training batch."""
     vqbet_vqvae_lr: float = 1e-3
@@ -209,7 +209,7 @@ class TrainConfig:
     """Clip the global gradient norm to this value (0 = off)."""
     ema: float = 0.0
     """EMA decay of weights used by the policy (0 = off, e.g. 0.999). The reference keeps one for the
-    diffusion head only; at 3k steps 0.999 did not help it (README, "differs on purpose"): set it for
+    diffusion head only; at 3k steps 0.999 did not help it (docs/training.md, "differs from the authors' code"): set it for
     long runs."""
     precision: Literal["auto", "bf16", "fp32"] = "auto"
     """Autocast dtype for forward/backward. 'auto': bf16 where the hardware has native bf16 (CUDA with
