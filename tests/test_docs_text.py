@@ -40,3 +40,40 @@ def test_the_scan_finds_what_it_looks_for(tmp_path):
     assert sum(bool(re.search(w, bad, re.IGNORECASE)) for w in WORDS) >= 4
     assert LINK.findall("[a](docs/missing.md) [b](https://x.org) [c](#here)") == ["docs/missing.md",
                                                                                  "https://x.org", "#here"]
+
+
+# "LIBERO's `scripts/create_dataset.py`" is another project's file, named as such
+NAMED = re.compile(r"(?<!'s )`((?:docs|benchmarks|src|scripts|clients|tests)/[\w./-]+\.(?:md|py|sh|toml|json))`")
+FILE_REF = re.compile(r"(?<![\w/.-])((?:docs|benchmarks|src|scripts|clients|tests)/[\w./-]*\w)")
+
+
+def _help_pages():
+    from cli_walk import parsers
+    return [(name, parser.format_help()) for name, parser in parsers()]
+
+
+def test_help_texts_speak_of_baku_and_name_files_that_exist():
+    """Every command's --help: none of the words above, and each repository file it names exists."""
+    bad = []
+    for name, text in _help_pages():
+        flat = " ".join(text.split())  # argparse wraps lines: judge the words, not the layout
+        bad += [f"{name}: {w}" for w in WORDS if re.search(w, flat, re.IGNORECASE)]
+        bad += [f"{name}: names {ref}, not in the repository" for ref in FILE_REF.findall(flat)
+                if not (ROOT / ref).exists() and not any(ch in ref for ch in "*<")]
+    assert not bad, "\n".join(bad)
+    assert len(_help_pages()) > 15
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_files_named_in_the_text_exist(page):
+    """A file a page names in backticks (`docs/x.md`, `benchmarks/y.py`, `src/baku/z.py`) is in the tree."""
+    names = NAMED.findall(page.read_text())
+    missing = sorted({n for n in names if not (ROOT / n).exists()})
+    assert not missing, f"{page.name} names files that are not in the repository: {missing}"
+
+
+def test_the_file_check_finds_a_missing_file():
+    text = "see `docs/missing.md` and `benchmarks/libero.py`; LIBERO's `scripts/create_dataset.py`"
+    names = NAMED.findall(text)
+    assert names == ["docs/missing.md", "benchmarks/libero.py"]
+    assert FILE_REF.findall("see docs/missing.md, or src/baku/cli.py.") == ["docs/missing.md", "src/baku/cli.py"]

@@ -9,23 +9,12 @@ import sys
 
 import pytest
 
-from baku.cli import build_parser
+from cli_walk import parsers
 from baku.commands.options import WORKERS_HELP, cli_workers, eval_workers, processes
 
 
 def _parsers():
-    """(name, parser) of every command and sub-command, the hidden ones (eval merge, export CHECKPOINT) too."""
-    out, todo = [], [("baku", build_parser())]
-    while todo:
-        name, parser = todo.pop()
-        out.append((name, parser))
-        for a in parser._actions:
-            if isinstance(a, argparse._SubParsersAction):
-                todo += [(f"{name} {n}", sp) for n, sp in a.choices.items()]
-        for extra, label in (("merge_parser", "merge"), ("policy_parser", "CHECKPOINT")):
-            if hasattr(parser, extra):
-                todo.append((f"{name} {label}", getattr(parser, extra)))
-    return out
+    return parsers()
 
 
 def _options(parser):
