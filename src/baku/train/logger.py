@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import json
 from pathlib import Path
 
@@ -43,8 +44,11 @@ class RunLogger:
 
 
 def read_log(log_jsonl) -> list[dict]:
-    """Every row of a run's ``log.jsonl``, in order (blank lines skipped)."""
-    return [json.loads(line) for line in Path(log_jsonl).read_text().splitlines() if line.strip()]
+    """Every row of a run's ``log.jsonl``, in order (blank lines skipped); a ``.gz`` file is read the same,
+    as the kept benchmark runs store their per-step logs compressed."""
+    path = Path(log_jsonl)
+    text = gzip.decompress(path.read_bytes()).decode() if path.suffix == ".gz" else path.read_text()
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
 
 
 def last_logged(log_jsonl, key: str, default: float = 0.0) -> float:
