@@ -9,7 +9,7 @@ import importlib
 import sys
 
 COMMANDS = ["train", "info", "act", "synth", "collect", "eval", "serve", "record", "ablate", "compare", "demo",
-            "import_data", "export_data", "experts"]
+            "import_data", "export_data", "experts", "reproduce"]
 
 
 class UserError(Exception):
