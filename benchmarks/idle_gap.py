@@ -64,7 +64,7 @@ def main() -> int:
         size = dict(SIZES[args.size])
         size.pop("target_p99_ms")
         ck = random_checkpoint(Path(tmp) / "ck", **size)
-        pol = Policy.from_checkpoint(ck)
+        pol = Policy.from_checkpoint(ck, runtime="torch")
         export_onnx(pol.model, pol.meta, Path(tmp) / "onnx", log=lambda s: None)
         folder = Path(tmp) / "onnx"
         if args.quantize:

@@ -110,14 +110,14 @@ def make_policy(name: str, ck, threads: int, export: Path, variants: dict, torch
     from baku.policy import Policy
 
     if name == "torch":
-        return torch_policy or Policy.from_checkpoint(ck)
+        return torch_policy or Policy.from_checkpoint(ck, runtime="torch")
     if name == "onnx":
         return Policy.from_checkpoint(ck, runtime="onnx", threads=threads, export_dir=export)
     if name == "local":  # the runner a robot computer uses (numpy + onnxruntime), on the same export
         from baku_client.runner import LocalPolicy
 
         return LocalPolicy(export, threads=threads)
-    base = torch_policy or Policy.from_checkpoint(ck)
+    base = torch_policy or Policy.from_checkpoint(ck, runtime="torch")
     return Policy(base.model, base.meta, backend=onnx_variant(base, export, threads, variants[name]))
 
 

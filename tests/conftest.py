@@ -7,6 +7,8 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
+# policies load on PyTorch unless a test asks for a runtime: the default (auto) exports every new checkpoint
+os.environ.setdefault("BAKU_RUNTIME", "torch")
 
 import pytest  # noqa: E402
 import torch  # noqa: E402

@@ -15,9 +15,10 @@ from pathlib import Path
 
 from baku.ablate import GROUPS, SUITE_COLUMN, Row, run_group
 from baku.config import Config, ConfigError
+from baku.models.arch import ARCHITECTURES
 
 GROUP = "baselines"
-ARCH_OF_LABEL = {"BAKU": "baku", "RT-1": "rt1", "MT-ACT": "mtact"}
+ARCH_OF_LABEL = {a.label: a.name for a in ARCHITECTURES.values()}  # the group's rows are labelled as the paper
 
 
 def rows_with(extra: dict[str, list[str]] | None) -> list[Row]:
@@ -27,10 +28,9 @@ def rows_with(extra: dict[str, list[str]] | None) -> list[Row]:
 
 
 def _params(run: str) -> int:
-    from baku.models.arch import param_counts
     from baku.policy import Policy
 
-    return int(param_counts(Policy.from_checkpoint(run).model)["total"])
+    return int(Policy.from_checkpoint(run, runtime="torch").model.param_counts()["total"])
 
 
 def run_compare(base: Config, out: Path, eval_kw: dict | None, extra: dict[str, list[str]] | None = None,

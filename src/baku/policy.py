@@ -12,13 +12,16 @@ Observations are raw and batched over N environments::
 temporal ensembling (or open-loop chunk execution, or first action; ``policy.ensemble``).
 Call ``reset()`` (or ``reset(env_ids)``) at the start of each episode.
 
-``runtime="onnx"`` (``from_checkpoint(..., runtime="onnx")`` or ``from_export(folder)``) runs the
-network on ONNX Runtime instead of PyTorch (``baku.export.runtime``); everything around the forward
-(checks, history, ensembling) is this same code.
+``from_checkpoint`` runs the network on ONNX Runtime wherever the checkpoint exports (``runtime="auto"``,
+the default: ``baku.export.select``; the export is made once and cached beside the checkpoint,
+``baku.export.cache``), else on PyTorch with the reason in ``runtime_note``; ``runtime="torch"`` or
+``"onnx"`` forces one. ``from_export(folder)`` runs an export alone. Everything around the forward
+(checks, history, ensembling) is this same code on both.
 """
 
 from __future__ import annotations
 
+import sys
 from collections import deque
 
 import numpy as np
@@ -40,13 +43,17 @@ class ObservationError(ValueError):
 
 class Policy:
     def __init__(self, model: BakuModel, meta: dict, device: str = "cpu", ensemble: str | None = None,
-                 ensemble_m: float | None = None, allow_new_instructions: bool = True, backend=None):
+                 ensemble_m: float | None = None, allow_new_instructions: bool = True, backend=None,
+                 torch_for_new_instructions: bool = False, runtime_note: str | None = None):
         self.model = model.to(device).eval()
         # backend: None = the PyTorch model's forward; else an object with predict(numpy inputs) -> chunks
         # (baku.export.runtime.OnnxBackend), which bakes in the trained instructions and nothing else.
+        # torch_for_new_instructions: a batch with an instruction the graph lacks runs on the PyTorch model
+        # (runtime auto: its weights are loaded); otherwise such an instruction is refused.
         self.backend = backend
         self.runtime = "torch" if backend is None else backend.name
-        if backend is not None:
+        self.runtime_note = runtime_note  # why runtime auto chose torch (None: it did not, or was not asked)
+        if backend is not None and not torch_for_new_instructions:
             allow_new_instructions = False
         if self.model.cfg.train.channels_last:  # the model feeds channels-last images; match the conv weights
             self.model.to(memory_format=torch.channels_last)
@@ -61,16 +68,20 @@ class Policy:
         self.last_chunk: np.ndarray | None = None
 
     @classmethod
-    def from_checkpoint(cls, path, device: str = "cpu", runtime: str = "torch", export_dir=None, threads: int = 0,
-                        deterministic: bool = False, solo_threads: int = 0, **kw) -> "Policy":
-        """runtime "onnx": export the checkpoint into ``export_dir`` (reused if it holds this checkpoint's
-        export; default a temporary folder) and run it on ONNX Runtime with ``threads`` (0 = its default);
-        ``solo_threads`` > 0 runs batches of one row on a second session with that many threads
-        (``OnnxBackend``). A path that is an export folder itself loads it (``from_export``)."""
+    def from_checkpoint(cls, path, device: str = "cpu", runtime: str | None = None, export_dir=None,
+                        threads: int = 0, deterministic: bool = False, solo_threads: int = 0, log=None,
+                        **kw) -> "Policy":
+        """runtime: "auto" (None = ``$BAKU_RUNTIME``, else auto): ONNX Runtime where the checkpoint exports,
+        else torch, the reason logged in one line and kept in ``runtime_note``; "onnx": ONNX Runtime or
+        ``RuntimeUnavailable``; "torch". The export is cached in ``<checkpoint>/export/`` (``export_dir``: a
+        folder of your own). threads: ONNX Runtime's intra-op threads (0 = its default); ``solo_threads`` > 0
+        runs batches of one row on a second session with that many threads (``OnnxBackend``). A path that is
+        an export folder itself loads it (``from_export``). log: where the runtime's lines go (stderr)."""
         from baku.export.runtime import check_runtime, is_export
 
-        check_runtime(runtime)
-        if runtime == "onnx" and is_export(path):
+        runtime = check_runtime(runtime)
+        log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        if runtime != "torch" and is_export(path):
             return cls.from_export(path, threads=threads, solo_threads=solo_threads, **kw)
         meta = read_meta(path)
         cfg = from_dict(meta["config"])
@@ -80,14 +91,18 @@ class Policy:
             raise ValueError(f"checkpoint {meta['path']} does not fit this baku version: missing {missing[:5]}, "
                              f"unexpected {unexpected[:5]}")
         if runtime == "onnx":
-            from baku.export.runtime import OnnxBackend, drop_temporary, ensure_export
+            from baku.export.cache import ExportSettings
+            from baku.export.select import onnx_backend
 
-            folder = ensure_export(model, meta, export_dir, deterministic=deterministic)
-            backend = OnnxBackend(folder, threads, solo_threads=solo_threads)
-            if export_dir is None:
-                drop_temporary(folder)
-            backend.check_against(model)
-            kw["backend"] = backend
+            kw["backend"] = onnx_backend(model, meta, export_dir, ExportSettings(deterministic=deterministic),
+                                         threads=threads, solo_threads=solo_threads, log=log)
+        elif runtime == "auto":
+            from baku.export.select import choose
+
+            choice = choose(model, meta, device, export_dir, threads=threads, solo_threads=solo_threads, log=log)
+            kw.update(backend=choice.backend, torch_for_new_instructions=True, runtime_note=choice.reason)
+            if choice.reason:
+                log(f"runtime torch: {choice.reason}")
         return cls(model, meta, device=device, **kw)
 
     @classmethod
@@ -221,13 +236,15 @@ class Policy:
             if not isinstance(instr, (list, tuple)) or len(instr) != n or not all(isinstance(t, str) and t.strip()
                                                                                   for t in instr):
                 raise ObservationError(f"key 'instruction' must be a non-empty string or a list of {n} strings")
+            texts = [t.strip() for t in instr]
             if self.backend is not None:  # the graph holds the embedding table: it takes indices
                 try:
-                    arrays["instruction"] = self.backend.net.instruction_index([t.strip() for t in instr])
+                    arrays["instruction"] = self.backend.net.instruction_index(texts)
                 except ValueError as e:
-                    raise ObservationError(str(e)) from None
-            else:
-                arrays["lang"] = self.embed_instructions([t.strip() for t in instr])
+                    if not self.allow_new_instructions:
+                        raise ObservationError(str(e)) from None
+            if "instruction" not in arrays:  # torch, or an instruction the graph lacks (run on torch)
+                arrays["lang"] = self.embed_instructions(texts)
         return n, arrays
 
     def predict_chunk(self, obs: dict, _arrays=None) -> np.ndarray:
@@ -246,7 +263,7 @@ class Policy:
 
     def _forward(self, batch: dict[str, np.ndarray]) -> np.ndarray:
         """Network inputs (numpy, [N, T, ...] per step, [N, ...] per env) -> action chunks float32 [N, q, A]."""
-        if self.backend is not None:
+        if self.backend is not None and "lang" not in batch:
             return self.backend.predict(batch)
         with torch.inference_mode():
             return self.model.predict({k: torch.from_numpy(v).to(self.device) for k, v in batch.items()}).cpu().numpy()

@@ -16,7 +16,7 @@ from baku.cli import UserError
 def add_parser(sub) -> None:
     p = sub.add_parser("act", help="run a checkpoint on a recorded episode and compare with its actions")
     p.add_argument("checkpoint", help="run folder (runs/latest: the newest run), checkpoint folder or "
-                                      "model.safetensors; with --runtime onnx also an export folder")
+                                      "model.safetensors, or an export folder (ONNX Runtime)")
     p.add_argument("--dataset", required=True, help="baku dataset holding the episode")
     p.add_argument("--episode", type=int, default=0, help="index of the episode in the dataset")
     p.add_argument("--instruction", help="override the episode's instruction")

@@ -133,7 +133,6 @@ def run(args: argparse.Namespace) -> int:
     from baku.eval.report import write_report
     from baku.eval.runner import EvalConfig, evaluate_policy
     from baku.eval.shard import parse_shard, write_part
-    from baku.policy import Policy
     from baku.suites.base import SuiteError
     from baku.suites.render import RenderBackendError
     from baku.train.checkpoint import resolve
@@ -147,11 +146,10 @@ def run(args: argparse.Namespace) -> int:
     from baku.commands.options import eval_workers
 
     workers = eval_workers(args.workers)  # worker processes besides this one (0: envs in this process)
-    if args.runtime == "torch":
-        policy = Policy.from_checkpoint(ck)
-    else:  # ONNX Runtime threads: as the runner picks torch's (1 beside render workers)
-        from baku.export.runtime import policy_from_args
-        policy = policy_from_args(args, threads=args.threads or (1 if workers else 0))
+    from baku.export.runtime import policy_from_args
+
+    # ONNX Runtime threads: as the runner picks torch's (1 beside render workers)
+    policy = policy_from_args(args, threads=args.threads or (1 if workers else 0))
     cfg = EvalConfig(tasks=args.tasks, episodes=args.episodes, workers=workers, envs=args.envs,
                      horizon=args.horizon, success=args.success, videos=args.videos, seed_offset=args.seed_offset,
                      video_size=args.video_size,

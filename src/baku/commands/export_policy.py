@@ -59,7 +59,7 @@ def run(args) -> int:
         check_runtime("onnx")
     except RuntimeUnavailable as e:
         raise UserError(str(e).replace("--runtime onnx", "baku export --format onnx")) from None
-    policy = Policy.from_checkpoint(args.checkpoint)
+    policy = Policy.from_checkpoint(args.checkpoint, runtime="torch")
     final = Path(args.out)
     if final.exists() and any(final.iterdir()):
         raise UserError(f"{final} exists and is not empty")

@@ -56,11 +56,11 @@ def run(args) -> int:
 
     cfg, spec = meta["config"], meta["spec"]
     print(f"checkpoint {meta['path']}  (step {meta['step']})")
-    from baku.models.arch import NAMES, arch_of, param_counts
+    from baku.models.arch import arch_of, get_arch
 
     arch = arch_of(cfg)
-    what = (f"head {cfg['model']['head']}, trunk {cfg['model']['trunk']}" if arch == "baku" else
-            f"baseline {NAMES[arch]} (docs/baselines.md)")
+    what = (f"baseline {get_arch(arch).label} (docs/baselines.md)" if get_arch(arch).own_head else
+            f"head {cfg['model']['head']}, trunk {cfg['model']['trunk']}")
     print(f"  model.arch {arch}, suite {cfg['suite']}, preset {cfg['preset']}, {what}"
           f", history {cfg['data']['history']}, chunk {cfg['data']['chunk']}")
     print(f"  cameras {spec['cameras']} at {spec['image_size']}px, proprio {spec['proprio_dim']}, "
@@ -68,8 +68,8 @@ def run(args) -> int:
     print(f"  instructions: {len(spec['instructions'])}")
     for s in spec["instructions"][:10]:
         print(f"    - {s}")
-    pol = Policy.from_checkpoint(path)
-    counts = param_counts(pol.model)
+    pol = Policy.from_checkpoint(path, runtime="torch")  # only its parameters are counted
+    counts = pol.model.param_counts()
     print("  parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items() if v))
     print(f"  dataset {meta.get('dataset', {}).get('path')}")
     if src := meta.get("init_from"):  # a fine-tune run (train.init_from); --json has the key lists

@@ -117,6 +117,24 @@ def solo_threads(args) -> int:
     return args.solo_threads
 
 
+def _runtime(args) -> str:
+    """The runtime to load with: --runtime (default auto); auto with --precision bf16 is torch (says so)."""
+    from baku.export.runtime import RuntimeUnavailable, check_runtime
+
+    try:
+        runtime = check_runtime(args.runtime)
+    except (RuntimeUnavailable, ValueError) as e:
+        raise UserError(str(e)) from None
+    if runtime == "onnx" and (args.precision != "fp32" or args.device != "cpu"):
+        raise UserError("--precision bf16 and --device apply to --runtime torch; ONNX Runtime runs fp32 on CPU")
+    if runtime == "torch" and args.solo_threads:
+        raise UserError("--solo-threads applies to --runtime onnx (torch runs every batch on --threads)")
+    if runtime == "auto" and args.precision != "fp32":
+        print(f"runtime torch: --precision {args.precision} runs on PyTorch", file=sys.stderr, flush=True)
+        runtime = "torch"
+    return runtime
+
+
 def run(args) -> int:
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port {args.port} is not a TCP port (0-65535)")
@@ -130,7 +148,6 @@ def run(args) -> int:
     tls = _tls(args)
     import torch
 
-    from baku.policy import Policy
     from baku.serve.server import PolicyServer
 
     if args.threads > 0:
@@ -138,16 +155,13 @@ def run(args) -> int:
     kw = {"allow_new_instructions": not args.no_new_instructions}
     if args.ensemble:
         kw["ensemble"] = args.ensemble
-    if args.runtime == "onnx":
-        if args.precision != "fp32" or args.device != "cpu":
-            raise UserError("--precision bf16 and --device apply to --runtime torch; ONNX Runtime runs fp32 on CPU")
-        from baku.export.runtime import policy_from_args
+    runtime = _runtime(args)
+    if runtime == "onnx":
         kw["allow_new_instructions"] = False  # the graph bakes in the trained instructions only
-        policy = policy_from_args(args, threads=args.threads, solo_threads=solo_threads(args), **kw)
-    else:
-        if args.solo_threads:
-            raise UserError("--solo-threads applies to --runtime onnx (torch runs every batch on --threads)")
-        policy = Policy.from_checkpoint(args.checkpoint, device=args.device, **kw)
+    from baku.export.runtime import policy_from_args
+
+    policy = policy_from_args(args, threads=args.threads, runtime=runtime, device=args.device,
+                              solo_threads=solo_threads(args), **kw)
     d = policy.describe()
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     server = PolicyServer(policy, token=token, max_message_bytes=int(args.max_message_mb * (1 << 20)) or None,
@@ -166,7 +180,7 @@ def run(args) -> int:
     def ready(port: int) -> None:
         print(f"policy {policy.meta.get('path')} (step {d['step']}): cameras {d['cameras']} "
               f"{d['image_size']}px, proprio {d['proprio_dim']}, action {d['action_dim']}, chunk {d['chunk']}, "
-              f"{d['control_hz'] or '?'} Hz, {len(d['instructions'])} instructions", flush=True)
+              f"{d['control_hz'] or '?'} Hz, {len(d['instructions'])} instructions; runtime {d['runtime']}", flush=True)
         scheme = "wss" if tls else "ws"
         print(f"listening on {scheme}://{args.host}:{port}" + (" (token required)" if token else "")
               + f"; max message {server.max_message_bytes / (1 << 20):.2f} MiB", flush=True)

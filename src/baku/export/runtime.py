@@ -1,22 +1,26 @@
-"""The inference runtime under a ``baku.policy.Policy``: PyTorch eager (``torch``) or ONNX Runtime (``onnx``).
+"""The inference runtime under a ``baku.policy.Policy``: PyTorch eager (``torch``), ONNX Runtime (``onnx``),
+or ``auto`` (the default): ONNX Runtime wherever the checkpoint exports, else torch (``baku.export.select``).
 
 ``Policy`` builds the graph inputs (history stacking, instruction -> index) and keeps the temporal
-ensembling either way; only the network's forward changes. With ``onnx``:
+ensembling either way; only the network's forward changes. With ONNX Runtime:
 
-- ``Policy.from_checkpoint(ckpt, runtime="onnx")`` exports the checkpoint (``baku.export.onnx_export``)
-  into ``export_dir`` (reused when it already holds an export of the same weights and config) or into a
-  temporary folder (a few seconds), then loads it;
+- ``Policy.from_checkpoint(ckpt)`` exports the checkpoint once into ``<checkpoint>/export/`` (or a per-user
+  cache, ``baku.export.cache``) and loads that export on every later start; ``export_dir`` names a folder
+  of your own instead;
 - ``Policy.from_export(folder)`` loads an export alone (the checkpoint is not needed).
 
-The graph runs no text encoder, so an ONNX policy accepts only the instructions it was trained on.
+The graph runs no text encoder: with ``onnx`` a policy accepts only the instructions it was trained on;
+with ``auto`` a request carrying another instruction runs on the PyTorch network instead.
+
+``$BAKU_RUNTIME`` (auto, torch, onnx) sets the default of every ``Policy.from_checkpoint`` and command
+that is not given a runtime.
 """
 
 from __future__ import annotations
 
 import json
-import shutil
+import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +28,9 @@ import numpy as np
 import baku.serve.protocol  # noqa: F401  (makes baku_client importable from a source checkout)
 from baku_client.exported import META_NAME, ExportedNetwork, ExportError, InputError, RuntimeMissing  # noqa: F401
 
-RUNTIMES = ("torch", "onnx")
-TEMP_PREFIX = "baku-onnx-"
+RUNTIMES = ("auto", "torch", "onnx")
+RUNTIME_ENV = "BAKU_RUNTIME"
+PARITY_TOL = 1e-3  # max abs action difference from PyTorch an export may have (as baku export checks)
 PACKAGES = "onnx, onnxruntime, onnxscript"  # what the onnx extra brings
 
 
@@ -33,18 +38,36 @@ class RuntimeUnavailable(RuntimeError):
     """The runtime asked for cannot run here (onnxruntime missing, the head cannot export, ...)."""
 
 
-def check_runtime(runtime: str) -> str:
+def default_runtime() -> str:
+    """The runtime a Policy or command gets when none is given: ``$BAKU_RUNTIME``, else auto."""
+    rt = os.environ.get(RUNTIME_ENV) or "auto"
+    if rt not in RUNTIMES:
+        raise ValueError(f"${RUNTIME_ENV}={rt!r}: choose one of {list(RUNTIMES)}")
+    return rt
+
+
+def missing_package() -> str | None:
+    """The first package of the onnx extra that does not import here (None: all do)."""
+    for mod in ("onnxruntime", "onnx", "onnxscript"):
+        try:
+            __import__(mod)
+        except ImportError:
+            return mod
+    return None
+
+
+def check_runtime(runtime: str | None) -> str:
+    """The runtime to use (None: ``default_runtime()``); ``onnx`` without its packages raises
+    RuntimeUnavailable naming the install command."""
+    runtime = runtime or default_runtime()
     if runtime not in RUNTIMES:
         raise ValueError(f"runtime {runtime!r}: choose one of {list(RUNTIMES)}")
-    if runtime == "onnx":
-        for mod in ("onnxruntime", "onnx", "onnxscript"):
-            try:
-                __import__(mod)
-            except ImportError:
-                from baku.install import install_hint
+    mod = missing_package() if runtime == "onnx" else None
+    if mod is not None:
+        from baku.install import install_hint
 
-                raise RuntimeUnavailable(f"--runtime onnx needs the '{mod}' package, which is not installed; "
-                                         f"install the onnx extra: {install_hint('onnx')}  ({PACKAGES})") from None
+        raise RuntimeUnavailable(f"--runtime onnx needs the '{mod}' package, which is not installed; "
+                                 f"install the onnx extra: {install_hint('onnx')}  ({PACKAGES})")
     return runtime
 
 
@@ -69,32 +92,20 @@ def _stderr(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-def ensure_export(model, meta: dict, export_dir=None, deterministic: bool = False, log=_stderr) -> Path:
-    """An export folder of this checkpoint: ``export_dir`` if it already holds one of the same weights and
-    config, else a new export there (or in a temporary folder when export_dir is None: the caller removes
-    it once loaded, see ``drop_temporary``)."""
+def ensure_export(model, meta: dict, export_dir, deterministic: bool = False, log=_stderr) -> Path:
+    """``export_dir`` if it already holds an export of the same weights and config, else a new export there."""
     from baku.export.onnx_export import export_onnx
 
-    if export_dir is not None:
-        d = Path(export_dir)
-        if is_export(d):
-            if _matches(d, meta):
-                return d
-            raise RuntimeUnavailable(f"{d} holds an export of another checkpoint or config (config_hash / "
-                                     "weights_sha256 differ); give an empty or new --export-dir")
-        out = d
-    else:
-        out = Path(tempfile.mkdtemp(prefix=TEMP_PREFIX)) / "export"
+    d = Path(export_dir)
+    if is_export(d):
+        if _matches(d, meta):
+            return d
+        raise RuntimeUnavailable(f"{d} holds an export of another checkpoint or config (config_hash / "
+                                 "weights_sha256 differ); give an empty or new --export-dir")
     try:
-        return export_onnx(model, meta, out, deterministic=deterministic, log=log)
+        return export_onnx(model, meta, d, deterministic=deterministic, log=log)
     except ExportError as e:
         raise RuntimeUnavailable(f"--runtime onnx: {e}") from None
-
-
-def drop_temporary(folder: Path) -> None:
-    """Remove an export ``ensure_export`` made in a temporary folder (ONNX Runtime holds the graph in memory)."""
-    if folder.parent.name.startswith(TEMP_PREFIX) and folder.parent.parent == Path(tempfile.gettempdir()):
-        shutil.rmtree(folder.parent, ignore_errors=True)
 
 
 class OnnxBackend:
@@ -133,6 +144,34 @@ class OnnxBackend:
                 raise ExportError(f"{self.folder}: export metadata field {k!r} is {md.get(k)!r}, the checkpoint's "
                                   f"policy has {v!r}")
 
+    def parity(self, model) -> float:
+        """Max abs difference of this graph's actions from the PyTorch network's on fixed random inputs;
+        ExportError above PARITY_TOL. Also the session's first (slowest) run, before any real request."""
+        import torch
+
+        from baku import kernels
+        from baku.export.onnx_export import ExportGraph, example_inputs
+
+        specs = self.meta["inputs"]
+        rows = 2 if self.meta["batch"] == "dynamic" else int(self.meta["batch"])
+        ex = example_inputs(specs, rows, len(self.meta["instructions"]), seed=12345)
+        names = [sp["name"] for sp in specs]
+        graph = ExportGraph(model.cpu().eval(), names, self.meta.get("head_inference"))
+        was = kernels._enabled
+        kernels.set_enabled(False)  # the layers the graph was traced from (no first-use kernel build)
+        try:
+            with torch.inference_mode():
+                ref = graph(*(torch.from_numpy(ex[n]) for n in names)).numpy()
+        finally:
+            kernels.set_enabled(was)
+        diff = float(np.abs(self.net.run(ex) - ref).max())
+        if not diff <= PARITY_TOL:
+            raise ExportError(f"{self.folder}: the export's actions differ from the PyTorch network's by {diff:.3g} "
+                              f"(> {PARITY_TOL:g}) on random inputs")
+        if self.solo is not None:
+            self.solo.run(ex)
+        return diff
+
     def predict(self, batch: dict[str, np.ndarray]) -> np.ndarray:
         """Graph inputs with N rows -> [N, q, A]; N = 1 runs on the solo session when there is one."""
         if self.solo is not None and len(next(iter(batch.values()))) == 1:
@@ -142,22 +181,24 @@ class OnnxBackend:
 
 def add_runtime_args(p) -> None:
     """``--runtime`` and ``--export-dir`` for the commands that run a policy (eval, serve, act)."""
-    p.add_argument("--runtime", choices=list(RUNTIMES), default="torch",
-                   help="inference runtime: torch (PyTorch eager) or onnx (ONNX Runtime; exports the "
-                        "checkpoint first; serve and act also take an export folder as CHECKPOINT; needs the onnx "
-                        "extra)")
+    p.add_argument("--runtime", choices=list(RUNTIMES), default=None,
+                   help="inference runtime: auto (default, or $BAKU_RUNTIME): ONNX Runtime when the onnx extra is "
+                        "installed and the checkpoint exports and matches PyTorch, else torch, saying why; torch "
+                        "(PyTorch eager); onnx (ONNX Runtime or an error; serve and act also take an export folder "
+                        "as CHECKPOINT). The export is made once and kept in CHECKPOINT/export/")
     p.add_argument("--export-dir", default=None, metavar="DIR",
-                   help="--runtime onnx: keep the export in DIR and reuse it next time (default: a temporary "
-                        "folder, re-exported each start, a few seconds)")
+                   help="keep the ONNX export in DIR instead of CHECKPOINT/export/ (reused when it holds this "
+                        "checkpoint's export)")
 
 
-def policy_from_args(args, threads: int = 0, **kw):
-    """The Policy of ``args.checkpoint`` with ``args.runtime``; runtime problems become UserErrors."""
+def policy_from_args(args, threads: int = 0, runtime: str | None = None, **kw):
+    """The Policy of ``args.checkpoint`` with ``runtime`` (default ``args.runtime``); runtime problems become
+    UserErrors."""
     from baku.cli import UserError
     from baku.policy import Policy
 
     try:
-        return Policy.from_checkpoint(args.checkpoint, runtime=args.runtime, export_dir=args.export_dir,
+        return Policy.from_checkpoint(args.checkpoint, runtime=runtime or args.runtime, export_dir=args.export_dir,
                                       threads=threads, **kw)
     except (RuntimeUnavailable, ExportError) as e:
         raise UserError(str(e)) from None
