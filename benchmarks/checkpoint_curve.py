@@ -1,4 +1,5 @@
-"""Success against training minutes from evaluations of a run's saved checkpoints.
+"""Success (or, on DMC, normalized return) against training minutes from evaluations of a run's saved
+checkpoints.
 
 Training with ``train.eval_every`` logs the curve as it goes (``success_vs_minutes.png`` in the run
 folder). A long run trained without it, or resumed for more minutes, still has its checkpoints: evaluate
@@ -10,7 +11,8 @@ placed at the training minute the log's clock (``train_s``, continued across res
         --out benchmarks/results/curve
 
 Writes ``--out``/success_vs_minutes.png (both success rules where the evaluations recorded both, 95%
-Wilson intervals as whiskers) and ``--out``/curve.json; prints the table.
+Wilson intervals as whiskers; for a return-scored suite, DMC, the suite's mean normalized return with its
+95% t interval) and ``--out``/curve.json; prints the table.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_info  # noqa: E402
 
-RULES = ("any", "last")
+RULES = ("any", "last", "return")
+SERIES = {"any": "eval_success_any", "last": "eval_success_last", "return": "eval_normalized_return"}
 
 
 def eval_point(d: dict, source: str) -> dict:
@@ -34,11 +37,16 @@ def eval_point(d: dict, source: str) -> dict:
     if not isinstance(step, int):
         raise ValueError(f"{source}: no checkpoint step ('step' or 'steps') in the evaluation JSON")
     rules = {}
+    if d.get("metric") == "normalized_return":  # DMC: the suite mean of the per-task normalized returns
+        m = d.get("mean") or {}
+        if "rate" not in m:
+            raise ValueError(f"{source}: a return-scored evaluation without its 'mean'")
+        rules["return"] = {k: m[k] for k in ("rate", "ci95", "episodes") if k in m}
     for rule, r in (d.get("by_rule") or {}).items():
         if rule in RULES and "rate" in r:
             rules[rule] = {k: r[k] for k in ("rate", "ci95", "successes", "episodes") if k in r}
     if not rules:
-        raise ValueError(f"{source}: no 'by_rule' success rates in the evaluation JSON")
+        raise ValueError(f"{source}: no 'by_rule' success rates or normalized return in the evaluation JSON")
     return {"step": step, "source": source, "rules": rules,
             "success_rule": d.get("success_rule"), "episodes_per_task": d.get("episodes_per_task")}
 
@@ -71,20 +79,21 @@ def main(argv=None) -> int:
 
     rows = read_log(a.log)
     pts = curve(rows, [eval_point(json.loads(Path(f).read_text()), f) for f in a.evals])
-    keys = {"any": "eval_success_any", "last": "eval_success_last"}
-    lines = {keys[r]: [(p["train_min"], p["rules"][r]["rate"]) for p in pts if r in p["rules"]] for r in RULES}
-    bands = {keys[r]: [tuple(p["rules"][r]["ci95"]) for p in pts if r in p["rules"]] for r in RULES}
+    lines = {SERIES[r]: [(p["train_min"], p["rules"][r]["rate"]) for p in pts if r in p["rules"]] for r in RULES}
+    bands = {SERIES[r]: [tuple(p["rules"][r]["ci95"]) for p in pts if r in p["rules"]] for r in RULES}
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     png = plot_success(lines, out / "success_vs_minutes.png", bands)
     record = {"command": " ".join(shlex.quote(x) for x in [sys.executable, *sys.argv]), "machine": machine_info(),
               "log": a.log, "points": pts, "png": png}
     (out / "curve.json").write_text(json.dumps(record, indent=1))
-    print("| step | training min | any | last |\n|---|---|---|---|")
+    shown = [r for r in RULES if any(r in p["rules"] for p in pts)]
+    names = {"any": "success, any", "last": "success, last", "return": "normalized return"}
+    print("| step | training min | " + " | ".join(names[r] for r in shown) + " |\n|---|---|" + "---|" * len(shown))
     for p in pts:
-        cell = {r: (f"{p['rules'][r]['rate']:.2f} ({p['rules'][r]['ci95'][0]:.2f}–{p['rules'][r]['ci95'][1]:.2f})"
-                    if r in p["rules"] else "—") for r in RULES}
-        print(f"| {p['step']} | {p['train_min']:.1f} | {cell['any']} | {cell['last']} |")
+        cell = {r: (f"{p['rules'][r]['rate']:.3f} ({p['rules'][r]['ci95'][0]:.3f}–{p['rules'][r]['ci95'][1]:.3f})"
+                    if r in p["rules"] else "—") for r in shown}
+        print(f"| {p['step']} | {p['train_min']:.1f} | " + " | ".join(cell[r] for r in shown) + " |")
     print(f"wrote {out / 'curve.json'} and {png}")
     return 0
 

@@ -82,3 +82,25 @@ def test_checkpoint_curve_refuses_an_evaluation_the_log_cannot_place(tmp_path, i
     with pytest.raises(ValueError, match="no training clock"):
         bench.curve([{"step": 100, "loss": 1.0}], [bench.eval_point({"step": 100, "by_rule": {"any": {"rate": 0.5}}},
                                                                    "e.json")])
+
+
+def test_checkpoint_curve_of_a_dmc_run_with_three_checkpoints(tmp_path, import_benchmark):
+    """DMC is scored by normalized return: three checkpoints' `baku eval --json` land at their training minutes
+    with the suite mean and its t interval; success rules do not appear."""
+    bench = import_benchmark("checkpoint_curve")
+    log = tmp_path / "log.jsonl"
+    log.write_text("".join(json.dumps({"step": s, "train_s": 1.5 * s}) + "\n" for s in (0, 2000, 4000, 6000)))
+    files = []
+    for step, mean in ((2000, 0.21), (6000, 0.58), (4000, 0.44)):
+        d = {"metric": "normalized_return", "step": step, "by_rule": None,
+             "mean": {"rate": mean, "ci95": [mean - 0.05, mean + 0.05], "episodes": 90, "successes": None}}
+        (tmp_path / f"e{step}.json").write_text(json.dumps(d))
+        files.append(str(tmp_path / f"e{step}.json"))
+    out = tmp_path / "curve"
+    assert bench.main(["--log", str(log), "--evals", *files, "--out", str(out)]) == 0
+    rec = json.loads((out / "curve.json").read_text())
+    got = [(p["step"], p["train_min"], p["rules"]["return"]["rate"], set(p["rules"])) for p in rec["points"]]
+    assert got == [(2000, 50.0, 0.21, {"return"}), (4000, 100.0, 0.44, {"return"}), (6000, 150.0, 0.58, {"return"})]
+    assert (out / "success_vs_minutes.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="without its 'mean'"):
+        bench.eval_point({"metric": "normalized_return", "step": 1}, "e.json")

@@ -278,7 +278,7 @@ def success_curve(log_jsonl: str | os.PathLike, path: str | os.PathLike) -> str 
 
 def plot_success(curves: dict[str, list[tuple[float, float]]], path: str | os.PathLike,
                  bands: dict[str, list[tuple[float, float]]] | None = None) -> str | None:
-    """Plot ``{eval_success | eval_success_any | eval_success_last: [(minutes, success)]}`` (None when
+    """Plot ``{eval_success | eval_success_any | eval_success_last | eval_normalized_return: [(minutes, rate)]}`` (None when
     empty); ``bands`` gives the same keys' 95% intervals as [(low, high)], one per point, drawn as whiskers."""
     if not any(curves.values()):
         return None
@@ -289,7 +289,8 @@ def plot_success(curves: dict[str, list[tuple[float, float]]], path: str | os.Pa
 
     fig, ax = plt.subplots(figsize=(6, 3.8))
     for key, style, label in (("eval_success", "o-", "success"), ("eval_success_any", "s--", "success (any)"),
-                              ("eval_success_last", "^--", "success (last)")):
+                              ("eval_success_last", "^--", "success (last)"),
+                              ("eval_normalized_return", "d-", "normalized return")):
         pts = curves.get(key)
         if not pts:
             continue
@@ -299,11 +300,12 @@ def plot_success(curves: dict[str, list[tuple[float, float]]], path: str | os.Pa
             lo, hi = zip(*bands[key])
             ax.errorbar(x, y, yerr=[np.subtract(y, lo), np.subtract(hi, y)], fmt="none", capsize=3,
                         color=line.get_color())
+    what = "normalized return" if set(k for k, v in curves.items() if v) == {"eval_normalized_return"} else "success"
     ax.set_xlabel("training minutes")
-    ax.set_ylabel("evaluation success")
+    ax.set_ylabel(f"evaluation {what}")
     ax.set_ylim(0, 1.05)
     ax.legend(loc="lower right", fontsize=8)
-    ax.set_title("success against training time")
+    ax.set_title(f"{what} against training time")
     return _save(fig, path)
 
 
