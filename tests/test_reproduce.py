@@ -122,7 +122,7 @@ def test_a_step_with_complete_outputs_is_skipped(machine, calls, capsys, tmp_pat
 
     # a finished report skips its evaluation (Meta-World: 10 episodes under the last-step rule)
     (tmp_path / "mw" / "eval").mkdir(parents=True)
-    (tmp_path / "mw" / "eval" / "results.json").write_text(json.dumps({"episodes_per_task": 10,
+    (tmp_path / "mw" / "eval" / "results.json").write_text(json.dumps({"episodes_per_task": 10, "step": 600_000,
                                                                       "success_rule": "last"}))
     calls.clear()
     rc, text, _ = _plan(capsys, "metaworld", "--out", str(tmp_path / "mw"))
@@ -130,9 +130,11 @@ def test_a_step_with_complete_outputs_is_skipped(machine, calls, capsys, tmp_pat
     assert [c[0] for c in calls] == ["collect", "train"]
 
 
-def test_a_report_under_another_rule_is_not_complete(machine, capsys, tmp_path):
+@pytest.mark.parametrize("report", [{"success_rule": "any", "step": 600_000}, {"success_rule": "last", "step": 5000}],
+                         ids=["another rule", "an earlier checkpoint"])
+def test_a_report_of_another_rule_or_checkpoint_is_not_complete(machine, capsys, tmp_path, report):
     (tmp_path / "eval").mkdir()
-    (tmp_path / "eval" / "results.json").write_text(json.dumps({"episodes_per_task": 10, "success_rule": "any"}))
+    (tmp_path / "eval" / "results.json").write_text(json.dumps({"episodes_per_task": 10, **report}))
     _, text, _ = _plan(capsys, "metaworld", "--dry-run", "--out", str(tmp_path))
     assert "skip" not in text
 
@@ -182,3 +184,18 @@ def test_figures_come_from_named_files_and_machines():
     for f in figs:
         assert f.seconds > 0 and f.cpu and f.cores and (Path(__file__).resolve().parents[1] / f.source).is_file()
     assert {(f.suite, f.stage) for f in figs} >= {("metaworld", "train"), ("dmc", "train")}
+
+
+def test_a_collection_is_complete_with_every_tasks_demos_or_its_recorded_give_up(tmp_path):
+    from baku.reproduce.plan import dataset_complete
+
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "index.json").write_text(json.dumps({"episodes": [{"task": "a"}] * 3 + [{"task": "b"}]}))
+    info = {"tasks_info": {"a": {}, "b": {}}}
+    (data / "meta.json").write_text(json.dumps({"info": info}))
+    assert dataset_complete(data, 3) == (False, "every task has 3 demos (1 of 2 now)")
+    info["expert"] = {"b": {"attempts": 19, "successes": 1}}  # the collection ran out of attempts on b
+    (data / "meta.json").write_text(json.dumps({"info": info}))
+    assert dataset_complete(data, 3)[0]
+    assert not dataset_complete(tmp_path / "data.partial", 3)[0]

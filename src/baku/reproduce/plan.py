@@ -109,19 +109,30 @@ def trained(run: Path, steps: int) -> tuple[bool, str]:
     return False, f"the run reached {steps:,} steps" + (f" (at {done:,} now)" if done else "")
 
 
-def evaluated(report: Path, episodes: int, rule: str | None = None) -> tuple[bool, str]:
-    """A report (``results.json``) with ``episodes`` per task, and the success rule ``rule`` where given."""
+def _of_step(r: dict, step: int | None) -> bool:
+    """A report of the trained checkpoint: one of an earlier checkpoint (a run evaluated before it ended)
+    is not the reproduction's."""
+    return step is None or r.get("step", step) == step
+
+
+def evaluated(report: Path, episodes: int, rule: str | None = None, step: int | None = None) -> tuple[bool, str]:
+    """A report (``results.json``) of the checkpoint at ``step`` with ``episodes`` per task, and the success
+    rule ``rule`` where given."""
     r = _json(report / "results.json")
     ok = bool(r) and r.get("episodes_per_task") == episodes and (rule is None or r.get("success_rule") == rule)
-    return ok, (f"{report}/results.json has {episodes} episodes per task" if not ok else "the report exists")
+    if ok and _of_step(r, step):
+        return True, "the report exists"
+    at = f" of step {step:,}" if step is not None else ""
+    return False, f"{report}/results.json{at} has {episodes} episodes per task"
 
 
-def part_written(out: Path, k: int, n: int) -> tuple[bool, str]:
-    """Shard ``k`` of ``n``: its part file (written atomically when the shard ends)."""
+def part_written(out: Path, k: int, n: int, step: int | None = None) -> tuple[bool, str]:
+    """Shard ``k`` of ``n``: its part file (written atomically when the shard ends), of the checkpoint at ``step``."""
     from baku.eval.shard import part_name
 
-    ok = (out / part_name((k, n))).is_file()
-    return ok, "its part exists" if ok else f"{out / part_name((k, n))} exists"
+    path = out / part_name((k, n))
+    ok = path.is_file() and _of_step(_json(path), step)
+    return ok, "its part exists" if ok else f"{path} exists"
 
 
 def experts_trained(folder: Path, tasks: list[str]) -> tuple[bool, str]:

@@ -82,17 +82,19 @@ def train_step(st: Settings, data: Path) -> Step:
 def eval_steps(st: Settings, label: str, out: Path, episodes: int, tasks: list[str], extra: list[str],
                rule: str | None = None) -> list[Step]:
     """One ``baku eval`` step, or ``--shards`` of them and a ``baku eval merge``, writing the report ``out``."""
-    run = st.out / "runs" / "baku"
+    from baku.config import preset
+
+    run, step = st.out / "runs" / "baku", preset(st.suite).train.steps
     base = ["baku", "eval", str(run), "--episodes", str(episodes), *extra, "--workers", str(st.workers)]
     units = {"episode": float(episodes * len(tasks)), "env step": float(episodes * _horizons(st.suite, tasks))}
-    whole, why = P.evaluated(out, episodes, rule)
+    whole, why = P.evaluated(out, episodes, rule, step)
     if st.shards <= 1:
         return [Step(f"eval, {label}", base + ["--out", str(out)], str(out / "results.json"), whole, why, "eval", units,
                      needs=f"the trained run {run}")]
     n = st.shards
     steps = []
     for k in range(n):
-        done, part_why = P.part_written(out, k, n)
+        done, part_why = P.part_written(out, k, n, step)
         steps.append(Step(f"eval, {label}, shard {k + 1} of {n}", base + ["--shard", f"{k}/{n}", "--out", str(out)],
                           str(out), whole or done, why if whole else part_why, "eval",
                           {u: v / n for u, v in units.items()}, needs=f"the trained run {run}"))
