@@ -63,7 +63,7 @@ def test_collect_records_states_actions_rewards_seeds(dataset):
 
 def test_collect_replays_the_expert_exactly(dataset, experts):
     """The stored actions are the expert's on the stored states (padded), from the recorded seed."""
-    from baku.experts.train import load_expert
+    from baku.experts.expert_files import load_expert
     from baku.suites import get_suite
 
     out, _ = dataset

@@ -10,7 +10,8 @@ import pytest
 pytest.importorskip("dm_control")
 
 from baku.experts.replay import NStepReplay  # noqa: E402
-from baku.experts.train import EXPERT_EVAL_SEED0, ExpertConfig, load_expert, train_experts  # noqa: E402
+from baku.experts.expert_files import load_expert  # noqa: E402
+from baku.experts.train import EXPERT_EVAL_SEED0, ExpertConfig, train_experts  # noqa: E402
 
 
 def test_nstep_returns_and_episode_end():
@@ -154,7 +155,9 @@ def test_sigterm_stops_the_parallel_workers(tmp_path):
 
 
 def test_missing_expert_says_how_to_train_it(tmp_path):
-    with pytest.raises(FileNotFoundError, match="baku experts dmc --tasks walker_walk"):
+    from baku.experts.expert_files import ExpertFileError
+
+    with pytest.raises(ExpertFileError, match="baku experts dmc --tasks walker_walk"):
         load_expert(tmp_path, "walker_walk")
 
 

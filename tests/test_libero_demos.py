@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 
-pytest.importorskip("libero.libero", reason="LIBERO simulator not installed (pip install 'baku[libero]')")
+pytest.importorskip("libero.libero", reason='LIBERO simulator not installed (pip install -e ".[libero]")')
 h5py = pytest.importorskip("h5py")
 
 from baku.data import DatasetError, EpisodeStore  # noqa: E402

@@ -12,7 +12,7 @@ import json
 import numpy as np
 import pytest
 
-pytest.importorskip("libero.libero", reason="LIBERO simulator not installed (pip install 'baku[libero]')")
+pytest.importorskip("libero.libero", reason='LIBERO simulator not installed (pip install -e ".[libero]")')
 
 from baku.suites import SuiteError, get_suite  # noqa: E402
 from baku.suites.base import EVAL_SEEDS  # noqa: E402

@@ -24,7 +24,7 @@ ACTIONS = [np.array([0.6, -0.4, 0.5, 0.2, 0.0, 0.3, 1.0]), np.array([-0.3, 0.5, 
 
 
 def _rollout(render: str | None) -> tuple[str, str, dict]:
-    pytest.importorskip("libero.libero", reason="LIBERO simulator not installed (pip install 'baku[libero]')")
+    pytest.importorskip("libero.libero", reason='LIBERO simulator not installed (pip install -e ".[libero]")')
     from baku.suites import get_suite
 
     env = get_suite("libero").make_env("libero_10:0", image_size=32, **({} if render is None else {"render": render}))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("libero.libero", reason="LIBERO simulator not installed (pip install 'baku[libero]')")
+pytest.importorskip("libero.libero", reason='LIBERO simulator not installed (pip install -e ".[libero]")')
 
 from baku.suites import SuiteError, get_suite  # noqa: E402
 from baku.suites.libero import MAX_STEPS, NUM_WAIT_STEPS, SUITES, init_states  # noqa: E402
