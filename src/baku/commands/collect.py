@@ -13,7 +13,7 @@ def add_parser(sub) -> None:
                        description="Record scripted-expert demonstrations into a baku dataset. Resumable: re-run "
                                    "the same command after an interruption to continue.")
     p.add_argument("suite", choices=["metaworld", "dmc", "libero"],
-                   help="simulated suite (dmc: from RL experts trained by `baku experts dmc`, state only; libero: "
+                   help="simulated suite (dmc: from RL experts, the ones baku ships or yours from `baku experts dmc`, state only; libero: "
                         "scripted planners, one <task>_demo.hdf5 per task in LIBERO's official layout, "
                         "docs/libero.md)")
     p.add_argument("--tasks", default=None,
@@ -27,7 +27,9 @@ def add_parser(sub) -> None:
     p.add_argument("--max-attempts", type=int, default=0,
                    help="attempts per task before giving up on it (default: 0 = Meta-World/DMC 3 x demos + 10, "
                         "LIBERO 2 x demos + 10)")
-    p.add_argument("--experts", default="experts/dmc", help="dmc: the folder of `baku experts dmc --out`")
+    p.add_argument("--experts", default="shipped",
+                   help="dmc: 'shipped' (the experts that come with baku, see docs/dmc.md) or the folder of "
+                        "`baku experts dmc --out`")
     p.add_argument("--image-size", type=int, default=None,
                    help="square image size in pixels (default: 84, the paper's; LIBERO 128, as the released files)")
     p.add_argument("--out", required=True, help="dataset folder to write (built in OUT.partial until complete)")

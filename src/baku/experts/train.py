@@ -5,7 +5,7 @@ Layout of the experts folder::
     EXPERTS/<task>/ckpt.safetensors   actor, critics, target, Adam moments, replay rows, torch RNG
                    state.json          env steps done, episodes, numpy RNG, evaluation history
                    expert.safetensors  the final actor (what ``baku collect dmc --experts`` loads)
-                   expert.json         task, true widths, budget, final evaluation return, timings
+                   expert.json         task, true widths, budget, final evaluation return, timings, sha256
     EXPERTS/summary.json              the final return per task (each run updates its own tasks)
 
 Counting: the budget is in **env steps** (dm_control steps; the authors' "frames"), two per
@@ -30,6 +30,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from baku.experts.expert_files import sha256
 
 TRAIN_SEED0, EXPERT_EVAL_SEED0 = 500_000_000, 600_000_000
 
@@ -197,7 +199,8 @@ def train_task(cfg: ExpertConfig, task: str, position: int = 0) -> dict:
             "env_steps": state["env_steps"], "episodes": state["episodes"], "return": final["return"],
             "normalized_return": None if final["return"] is None else final["return"] / 1000.0,
             "train_s": state["train_s"], "history": state["history"], "learner": "ddpg-nstep (baku.experts.agent)",
-            "keep": cfg.keep, "best_return": state.get("best_return"), "best_env_steps": state.get("best_env_steps")}
+            "keep": cfg.keep, "best_return": state.get("best_return"), "best_env_steps": state.get("best_env_steps"),
+            "sha256": sha256(folder / "expert.safetensors")}
     (folder / "expert.json").write_text(json.dumps(info, indent=1))
     env.close()
     return info
@@ -254,25 +257,3 @@ def train_experts(cfg: ExpertConfig) -> dict[str, dict]:
     summary.update({t: {k: results[t][k] for k in keys} for t in tasks})
     summary_path.write_text(json.dumps(summary, indent=1))
     return {t: results[t] for t in tasks}
-
-
-def load_expert(folder: str | os.PathLike, task: str):
-    """The trained actor of ``task`` as a callable float32[S_true] -> float32[A_true] (deterministic)."""
-    from safetensors.torch import load_file
-
-    from baku.experts.agent import DDPGAgent
-
-    path = Path(folder) / task
-    meta_path = path / "expert.json"
-    if not meta_path.exists():
-        raise FileNotFoundError(f"no expert for {task} in {folder} (no {meta_path}); train it with "
-                                f"`baku experts dmc --tasks {task} --out {folder}`")
-    meta = json.loads(meta_path.read_text())
-    from baku.experts.agent import AgentConfig
-
-    agent = DDPGAgent(meta["state_dim"], meta["action_dim"], AgentConfig(hidden=meta["hidden"]))
-    agent.load_tensors(load_file(str(path / "expert.safetensors")), weights_only=True)
-    agent.actor.eval()
-    fn = lambda s: agent.act(s)  # noqa: E731
-    fn.meta = meta
-    return fn

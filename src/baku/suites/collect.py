@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from baku.data.store import DatasetWriter, Episode
+from baku.experts.expert_files import SHIPPED
 from baku.suites import get_suite
 from baku.suites.base import SuiteEnv, SuiteError, demo_seed
 
@@ -68,7 +69,8 @@ class CollectConfig:
     """Start-state protocol of suites that have several (Meta-World: ``random`` / ``benchmark``; None = the
     suite's first, ``random``); recorded in the dataset, and evaluation of its policies uses it too."""
     experts: str = ""
-    """Folder of trained RL experts (``baku experts dmc --out``) for suites without scripted ones (DMC)."""
+    """RL experts for suites without scripted ones (DMC): ``"shipped"`` (baku's own, in the package; also
+    when empty) or the folder of ``baku experts dmc --out``."""
 
 
 def expert_steps(env, seed: int, horizon: int, hold: bool = False):
@@ -167,9 +169,9 @@ def _work(cfg: CollectConfig, job: dict, emit) -> None:
     full = bool(getattr(suite, "rl_experts", False))
     try:
         if full:  # trained RL experts (DMC): the policy of the task's expert folder
-            from baku.experts.train import load_expert
+            from baku.experts.expert_files import load_expert
 
-            env.expert = load_expert(cfg.experts or "experts/dmc", job["task"])
+            env.expert = load_expert(cfg.experts or SHIPPED, job["task"])
         got, seed = 0, job["start"]
         while got < job["need"] and seed < job["max_attempts"]:
             t0 = time.perf_counter()
@@ -223,10 +225,9 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     if cfg.after_success == "hold" and type(probe).hold_action is SuiteEnv.hold_action:
         raise SuiteError(f"--after-success hold: the {cfg.suite} suite has no hold action; use expert")
     if getattr(suite, "rl_experts", False):  # every task's expert must exist before anything is written
-        from baku.experts.train import load_expert
+        from baku.experts.expert_files import check_experts
 
-        for t in cfg.tasks:
-            load_expert(cfg.experts or "experts/dmc", t)
+        check_experts(cfg.experts or SHIPPED, cfg.tasks)
     settings = {"suite": cfg.suite, "render": cfg.render, "image_size": cfg.image_size,
                 "camera_override": cfg.camera, "tail": cfg.tail, "after_success": cfg.after_success,
                 "images": cfg.images}
@@ -234,7 +235,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         settings["starts"] = cfg.starts
     info = {**settings, "fps": suite.fps, "action_meaning": suite.action_meaning,
             "source": f"baku collect {cfg.suite} ("
-                      + (f"RL experts from {cfg.experts or 'experts/dmc'})" if getattr(suite, "rl_experts", False)
+                      + (f"RL experts from {cfg.experts or SHIPPED})" if getattr(suite, "rl_experts", False)
                          else "scripted experts)"), "goal_observable": True,
             "image_orientation": "rotated 180 degrees from MuJoCo's buffer (physically correct)",
             "seeds": "demo seeds per task: 0, 1, 2, ... (range [0, 1e6)); evaluation uses [1e9, 1e9 + 1e6)",
