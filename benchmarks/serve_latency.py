@@ -1,11 +1,15 @@
-"""Round-trip latency of ``baku serve`` on this machine: 1, 4 and 16 concurrent robots, each at 10 Hz.
+"""Round-trip latency of ``baku serve`` on this machine: 1, 4 and 16 concurrent robots, each at a robot's pace.
 
-    flock /tmp/baku-heavy.lock .venv/bin/python benchmarks/serve_latency.py   # full run, ~10 min
+    .venv/bin/python benchmarks/serve_latency.py --pace-hz 10          # full run, ~10 min
+    python benchmarks/serve_latency.py --pace-hz 0 --clients 1         # back to back, for the comparison
     python benchmarks/serve_latency.py --quick              # 15 requests per robot, no p99
     python benchmarks/serve_latency.py --threads 2 --precision bf16 --out benchmarks/results/serve_latency.json
-    flock /tmp/baku-heavy.lock .venv/bin/python benchmarks/serve_latency.py --runtimes torch,onnx --images raw \
+    .venv/bin/python benchmarks/serve_latency.py --runtimes torch,onnx --images raw \
         --clients 1,16 --out benchmarks/results/serve_latency_runtimes.json   # both runtimes, one run
 
+``--pace-hz`` (alias ``--hz``): each robot sends a request on a fixed grid at that rate (``pacing.Pacer``: an
+overrun skips the slots it missed and counts them, as ``FixedRateLoop`` does on a robot), so the server idles
+between a robot's requests as it does in deployment; 0 sends them back to back.
 ``--runtimes``: the server's ``--runtime`` (torch, onnx; several = one server each, run one after the
 other per model, so both appear in one JSON). ``--solo-threads 0,1``: with onnx, one server per value
 (``baku serve --solo-threads``; ``auto`` = its default, off), all started together and measured in turn at each
@@ -16,7 +20,7 @@ inference thread); rows tagged ``/hand`` are the latter.
 Two policy sizes, the real BAKU architecture with random weights (latency does not depend on the
 weights): Meta-World-sized (1 camera 84x84, no proprio, chunk 10) and xArm-sized (4 cameras
 128x128, 8-d proprio, chunk 20). Each client is a ``baku_client.PolicyClient`` running its own
-``FixedRateLoop`` at 10 Hz (the paper's control rate) in a thread of this process; the server is a
+paced loop (``--pace-hz``, 10 Hz by default: the paper's control rate) in a thread of this process; the server is a
 separate ``baku serve`` process. Frames are sent raw (uint8) or as JPEG (quality 90).
 
 Reported per setting, from ``--samples`` requests in all (default 1,000, split over the robots;
@@ -24,7 +28,7 @@ a p99 from fewer is one or two observations, so it is null below 1,000): the rou
 (client send -> reply decoded) p50/p95/p99 without the client's frame encoding, the same with
 it (``call_*``: what a robot's ``infer()`` call costs, JPEG compression included), the encoding
 alone, the server's pure inference time (``infer_ms``) and queueing (``queue_ms``, waiting for
-the one inference thread), and missed 10 Hz deadlines. The JSON records the machine and the load
+the one inference thread), and missed deadlines. The JSON records the machine and the load
 before and after, and says "quiet" only by the rule in benchmarks/machine.py. Prints a table and
 writes JSON.
 """
@@ -45,6 +49,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import load_info, machine_info, percentiles, quiet_label, write_result  # noqa: E402
+from pacing import Pacer  # noqa: E402
 
 MODELS = {
     "metaworld": dict(preset_name="metaworld", cameras=["corner"], image_size=84, proprio_dim=4, action_dim=4,
@@ -55,7 +60,7 @@ MODELS = {
 
 
 def one_setting(url: str, meta: dict, clients: int, jpeg: bool, requests: int, hz: float) -> dict:
-    from baku_client import FixedRateLoop, PolicyClient
+    from baku_client import PolicyClient
     from baku_client import protocol as P
 
     rng = np.random.default_rng(0)
@@ -75,21 +80,22 @@ def one_setting(url: str, meta: dict, clients: int, jpeg: bool, requests: int, h
             c.infer(obs)
         c.reset()
         barrier.wait()
-        time.sleep(i / (hz * clients))  # spread the robots' phases over one period, as real robots would be
         rtt, call, infer, queue, enc = [], [], [], [], []
-        loop = FixedRateLoop(hz)
-        for _ in loop.ticks(max_steps=requests):
-            t0 = time.perf_counter()
-            out = c.infer(obs)
-            call.append((time.perf_counter() - t0) * 1e3)  # encode + round trip, what the robot waits
-            enc.append(call[-1] - out["rtt_ms"])
+
+        def record(out: dict, ms: float) -> None:
+            call.append(ms)  # encode + round trip, what the robot waits
+            enc.append(ms - out["rtt_ms"])
             rtt.append(out["rtt_ms"])
             infer.append(out["timing"]["infer_ms"])
             queue.append(out["timing"]["queue_ms"])
+
+        # the robots' phases spread over one period, as real robots' would be
+        run = Pacer(hz).run(lambda: c.infer(obs), requests, phase_s=i / (hz * clients) if hz else 0.0,
+                            on_result=record)
         c.close()
         with lock:
             results.append({"rtt": rtt, "call": call, "infer": infer, "queue": queue, "encode": enc,
-                             "missed": loop.stats.missed, "overruns": loop.stats.overruns})
+                            "missed": run.missed, "overruns": run.late_starts})
 
     threads = [threading.Thread(target=robot, args=(i,)) for i in range(clients)]
     [t.start() for t in threads]
@@ -124,8 +130,10 @@ def main() -> int:
                     help="torch threads of the server (1: on a shared machine more threads spin and contend)")
     ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="server inference precision")
     ap.add_argument("--max-batch", type=int, default=32, help="server micro-batching (1 = off)")
-    ap.add_argument("--hz", type=float, default=10.0)
-    ap.add_argument("--runtimes", default="torch", help="server --runtime values to run in turn (torch,onnx)")
+    ap.add_argument("--pace-hz", "--hz", dest="hz", type=float, default=10.0,
+                    help="each robot's request rate on a fixed grid (default 10, the paper's; 0 = back to back)")
+    ap.add_argument("--runtimes", default="auto",
+                    help="server --runtime values to run in turn (auto, torch, onnx; default auto, baku serve's)")
     ap.add_argument("--images", default="raw,jpeg", help="frame encodings to run (raw, jpeg)")
     ap.add_argument("--solo-threads", default="auto",
                     help="onnx: the server's --solo-threads values, comma-separated (auto = its default)")
@@ -144,7 +152,7 @@ def main() -> int:
     before = load_info()
     info = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": machine_info(),
             "server_threads": args.threads, "precision": args.precision, "max_batch": args.max_batch,
-            "hz": args.hz, "runtimes": args.runtimes.split(","), "solo_threads": args.solo_threads.split(","),
+            "pace_hz": args.hz, "runtimes": args.runtimes.split(","), "solo_threads": args.solo_threads.split(","),
             "inline": args.inline.split(","), "requests_per_robot": {n: per_robot(int(n)) for n in args.clients.split(",")},
             "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
     print(f"# {info['command']}\n# {info['machine']['cpu']}, {info['machine']['cores']} cores, torch "
@@ -155,8 +163,8 @@ def main() -> int:
         for name in args.models.split(","):
             ck = random_checkpoint(Path(tmp) / name, **MODELS[name])
             for rt in args.runtimes.split(","):
-                extra = ["--runtime", rt, "--export-dir", str(Path(tmp) / name / "onnx")] if rt != "torch" else []
-                solos = args.solo_threads.split(",") if rt == "onnx" else ["auto"]
+                extra = ["--runtime", rt]  # the export is cached beside the checkpoint: made once per model
+                solos = args.solo_threads.split(",") if rt != "torch" else ["auto"]
                 variants = [(solo, inl) for solo in solos for inl in args.inline.split(",")]
                 with contextlib.ExitStack() as stack:
                     servers = {}
@@ -171,12 +179,12 @@ def main() -> int:
                     for n in (int(x) for x in args.clients.split(",")):
                         for jpeg in (enc == "jpeg" for enc in args.images.split(",")):
                             for (solo, inl), srv in servers.items():
-                                r = {"model": name, "runtime": rt, "solo_threads": solo, "inline": inl,
+                                r = {"model": name, "runtime": rt, "served_runtime": meta.get("runtime"), "solo_threads": solo, "inline": inl,
                                      **one_setting(srv.url, meta, n, jpeg, per_robot(n), args.hz)}
                                 rows.append(r)
                                 p99 = "—" if r["rtt_p99_ms"] is None else f"{r['rtt_p99_ms']:.1f}"
                                 cp99 = "—" if r["call_p99_ms"] is None else f"{r['call_p99_ms']:.1f}"
-                                tag = (f"{rt}/{solo}" if rt == "onnx" else rt) + ("" if inl == "on" else "/hand")
+                                tag = (f"{rt}/{solo}" if rt != "torch" else rt) + ("" if inl == "on" else "/hand")
                                 print(f"{name:9s} {tag:10s} {n:3d} clients {r['images']:4s} "
                                       f"{r['request_bytes'] / 1024:7.1f} KiB  n {r['n']:5d}  rtt p50 "
                                       f"{r['rtt_p50_ms']:6.1f} p95 {r['rtt_p95_ms']:6.1f} p99 {p99:>6s} ms | with "
