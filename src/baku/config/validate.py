@@ -1,4 +1,5 @@
-"""Whole-config checks: ranges, combinations that cannot train, and options a baseline does not support.
+"""Whole-config checks: ranges, combinations that cannot train, and options an architecture does not support
+(declared with the architecture, ``baku.models.arch``).
 
 Each failure is a :class:`ConfigError` naming the key and the value it got.
 """
@@ -6,6 +7,7 @@ Each failure is a :class:`ConfigError` naming the key and the value it got.
 from __future__ import annotations
 
 from baku.config.schema import Config, ConfigError
+from baku.models.arch import get_arch
 
 
 MIN_IMAGE_SIZE = 16
@@ -13,6 +15,7 @@ MIN_IMAGE_SIZE = 16
 
 
 def validate(cfg: Config) -> None:
+    arch = get_arch(cfg.model.arch)  # and the options it does not support (baku.models.arch)
     checks = [
         (cfg.data.history >= 1, "data.history must be >= 1"),
         (cfg.data.chunk >= 1, "data.chunk must be >= 1"),
@@ -29,7 +32,7 @@ def validate(cfg: Config) -> None:
         (not (cfg.data.val_episodes and cfg.data.val_fraction), "data.val_episodes and data.val_fraction: "
                                                                 "hold out episodes by name or by fraction, not both "
                                                                 "(with data.val_episodes, set data.val_fraction=0)"),
-        (cfg.model.mlp_loss == "mse" or (cfg.model.head == "mlp" and cfg.model.arch == "baku"),
+        (cfg.model.mlp_loss == "mse" or (cfg.model.head == "mlp" and not arch.own_head),
          f"model.mlp_loss={cfg.model.mlp_loss} applies to BAKU's MLP head (model.head=mlp, model.arch=baku); "
          f"this config has model.head={cfg.model.head}, model.arch={cfg.model.arch}"),
         (cfg.train.steps >= 1, "train.steps must be >= 1"),
@@ -49,32 +52,6 @@ def validate(cfg: Config) -> None:
         (0 <= cfg.model.dropout < 1, "model.dropout must be in [0, 1)"),
         (cfg.policy.ensemble_m >= 0, "policy.ensemble_m must be >= 0"),
     ]
-    for ok, msg in checks + _arch_checks(cfg):
+    for ok, msg in checks + arch.rules(cfg):
         if not ok:
             raise ConfigError(msg)
-
-
-def _arch_checks(cfg: Config) -> list[tuple[bool, str]]:
-    """Settings a baseline does not support: an error naming the option (docs/baselines.md)."""
-    m, d, a = cfg.model, cfg.data, cfg.model.arch
-    if a == "baku":
-        return []
-    own = f"model.arch={a}"
-    return [
-        (a != "rt1" or d.chunk == 1, f"data.chunk={d.chunk}: {own} predicts one action per step (no action "
-                                     f"chunking); set data.chunk=1 (the rt1-<suite> presets do)"),
-        (a != "mtact" or d.history == 1, f"data.history={d.history}: {own} has no observation history; set "
-                                         f"data.history=1 (the mtact-<suite> presets do)"),
-        (m.prompt == "text", f"model.prompt={m.prompt}: goal-image prompts are not implemented for {own}; "
-                             f"use model.prompt=text"),
-        (m.head == "mlp", f"model.head={m.head}: {own} has its own action head (RT-1: binned actions, MT-ACT: "
-                          f"the CVAE decoder); model.head applies to model.arch=baku"),
-        (m.trunk == "gpt" and m.tokens == "separate" and not m.separate_encoders,
-         f"model.trunk / model.tokens / model.separate_encoders are BAKU options; {own} takes the defaults "
-         f"(gpt, separate, false)"),
-        (m.rt1_bins >= 2 and m.rt1_tokens >= 1, "model.rt1_bins must be >= 2 and model.rt1_tokens >= 1"),
-        (m.mtact_latent >= 1 and m.mtact_ffn >= 1 and m.mtact_dec_layers >= 1,
-         "model.mtact_latent, model.mtact_ffn and model.mtact_dec_layers must be >= 1"),
-        (m.mtact_kl_weight >= 0 and m.mtact_backbone_lr > 0, "model.mtact_kl_weight must be >= 0 and "
-                                                            "model.mtact_backbone_lr > 0"),
-    ]

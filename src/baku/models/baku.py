@@ -12,13 +12,12 @@ predicts a whole chunk of q actions per step as one q*A vector.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
-
 import torch
 import torch.nn as nn
 from einops import rearrange
 
 from baku.config import Config
+from baku.models.contract import ModelSpec, PolicyModel
 from baku.models.heads import HEADS
 from baku.models.init import init_weights
 from baku.models.inputs import lowdim_and_lang, setup_inputs
@@ -29,26 +28,11 @@ from baku.models.text import TEXT_DIM
 from baku.models.trunk import GPTTrunk, MLPTrunk
 
 
-@dataclass
-class ModelSpec:
-    """What the data looks like; derived from the dataset, stored in every checkpoint."""
-
-    cameras: list[str]
-    action_dim: int
-    proprio_dim: int = 0
-    state_dim: int = 0
-    image_size: int = 0
-    instructions: list[str] = field(default_factory=list)
-    action_meaning: list[str] = field(default_factory=list)
-    fps: float = 0.0
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-class BakuModel(nn.Module):
-    """Options (config): trunk gpt|mlp, tokens separate|concat, prompt text|goal|intermediate_goal,
+class BakuModel(PolicyModel):
+    """The model contract (``baku.models.contract``) for BAKU. Options (config): trunk gpt|mlp, tokens separate|concat, prompt text|goal|intermediate_goal,
     history h with loss at every action token or the last, FiLM on/off, shared/separate encoders."""
+
+    arch = "baku"
 
     def __init__(self, cfg: Config, spec: ModelSpec, stats: dict):
         super().__init__()
@@ -153,9 +137,6 @@ class BakuModel(nn.Module):
         lowdim, lang = lowdim_and_lang(self, batch)
         return batch.get("images") if self.cameras else None, lowdim, lang, batch.get("goal_images")
 
-    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        return self.loss(batch)  # DDP and torch.compile wrap forward()
-
     def loss(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """batch: images/proprio/state [B, T, ...], actions [B, T, q, A] raw, action_mask [B, T, q]."""
         feat = self.features(*self._inputs(batch))
@@ -172,6 +153,12 @@ class BakuModel(nn.Module):
         feat = self.features(*self._inputs(batch))[:, -1:]
         chunk = self.head.predict(feat).float()[:, 0]
         return self.normalizer.unnormalize("actions", rearrange(chunk, "b (q a) -> b q a", q=self.chunk))
+
+    def prefit_stage(self) -> nn.Module:
+        return self.head  # every head has the stage's interface; most have nothing to fit (needs_fit() False)
+
+    def param_counts(self) -> dict[str, int]:
+        return param_counts(self)
 
 
 def param_counts(model: BakuModel) -> dict[str, int]:

@@ -38,7 +38,6 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from baku.models.heads.diffusion import DiffusionHead
 
 #: Standard deviation of the learned position tables (nanoGPT / GPT-2 and Diffusion Policy).
 POS_STD = 0.02
@@ -111,5 +110,4 @@ def init_weights(model: nn.Module) -> None:
             model.action_token.normal_()
     orthogonal_linears(model.head)
     layer_norms(model.head)
-    if isinstance(model.head, DiffusionHead):
-        init_diffusion_denoiser(model.head.net)
+    model.head.init_own_weights()  # a head's own rules (the diffusion denoiser: init_diffusion_denoiser)

@@ -96,6 +96,9 @@ class RT1Model(BaselineModel):
         self.head = RT1Head(H, H, spec.action_dim, m.rt1_bins)
         self._init()
 
+    def prefit_stage(self) -> RT1Head:
+        return self.head  # its bins, fitted on the training actions
+
     def _init(self) -> None:
         """As the authors: torchvision's ResNet rule on the encoder, PyTorch defaults on TokenLearner, image
         projector and state encoder, orthogonal Linear layers (utils.weight_init) on the language / proprio

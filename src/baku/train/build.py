@@ -10,14 +10,14 @@ from baku.config import Config, to_dict
 from baku.data.checks import check_store
 from baku.data.sampler import WindowSampler, split_episodes
 from baku.data.store import DatasetError, EpisodeStore
-from baku.models.baku import BakuModel, ModelSpec
 from baku.models.arch import make_model
+from baku.models.contract import ModelSpec, PolicyModel
 
 
 @dataclass
 class Built:
     store: EpisodeStore
-    model: BakuModel  # or a baseline (model.arch=rt1|mtact): the same interface, baku.models.baseline
+    model: PolicyModel
     train_sampler: WindowSampler
     val_sampler: WindowSampler | None
     meta: dict  # config / spec / stats, stored in every checkpoint
@@ -103,7 +103,7 @@ def build(cfg: Config, embed_text: bool = True) -> Built:
                      image_size=cfg.model.image_size if d.obs == "pixels" else 0,
                      instructions=store.instructions, action_meaning=list(info.get("action_meaning", [])),
                      fps=float(info.get("fps", 0) or 0))
-    model = make_model(cfg, spec, store.stats)  # model.arch picks BAKU, RT-1 or MT-ACT (baku.models.arch)
+    model = make_model(cfg, spec, store.stats)  # the architecture model.arch names (baku.models.arch)
     if embed_text and cfg.model.language:
         import torch
 

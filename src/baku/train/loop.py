@@ -157,7 +157,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     # Pre-train -> fine-tune: after the model and the new data's statistics, before pre-fit and optimizer.
     resuming = resume is not None and (run_dir / "checkpoints" / "latest").exists()
     init_from.apply(model, cfg, built.meta, run_dir, resuming, rank)
-    head = getattr(model, "head", None)  # MT-ACT has no separate head
+    head = model.prefit_stage()
     if head is not None and head.needs_fit():
         from baku.train.prefit import prefit_head
 
@@ -166,8 +166,7 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
             prefit_head(head, chunks, masks, Path(t.out_dir) / ".cache" / "prefit",
                         fingerprint(built.store, built.train_sampler.episodes.tolist()),
                         log=print if rank == 0 else (lambda *a, **k: None))
-    # A model with its own learning rates per group (MT-ACT's backbone) gives them; else one group.
-    opt = make_optimizer(model.param_groups() if hasattr(model, "param_groups") else model.parameters(), cfg)
+    opt = make_optimizer(model.param_groups(), cfg)  # MT-ACT trains its backbone at its own learning rate
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg))
     start = 0
     ema = EMA(model, t.ema) if t.ema > 0 else None
@@ -354,7 +353,7 @@ def _log_eval(logger: RunLogger, row: dict) -> None:
 
 
 def _loss(net, batch):
-    # DDP needs forward() to be the call; BakuModel.loss is reached through it.
+    # DDP needs forward() to be the call; the model's loss is reached through it.
     if isinstance(net, torch.nn.parallel.DistributedDataParallel) or hasattr(net, "_orig_mod"):
         return net(batch)
     return net.loss(batch)

@@ -50,6 +50,10 @@ class ActionHead(nn.Module):
         """feat [B, T, D] -> normalized action chunks [B, T, q*A]."""
         raise NotImplementedError
 
+    def init_own_weights(self) -> None:
+        """Initialization the model's shared rules (``baku.models.init``: orthogonal Linear, LayerNorm) do not
+        cover; called after them. Default: none."""
+
     def needs_fit(self) -> bool:
         """True when the head has a pre-training stage on the action chunks (k-means, VQ-VAE)."""
         return False

@@ -50,11 +50,11 @@ class BeTHead(FittedHead):
 
     def __init__(self, in_dim: int, action_dim: int, chunk: int, cfg):
         super().__init__(in_dim, action_dim, chunk, cfg)
-        self.bins = int(getattr(cfg, "bet_bins", 64))
-        self.kmeans_iters = int(getattr(cfg, "bet_kmeans_iters", 200))
-        self.offset_weight = float(getattr(cfg, "bet_offset_weight", 100.0))
-        self.gamma = float(getattr(cfg, "focal_gamma", 2.0))
-        self.inference = str(getattr(cfg, "bet_inference", "sample"))
+        self.bins = int(cfg.bet_bins)
+        self.kmeans_iters = int(cfg.bet_kmeans_iters)
+        self.offset_weight = float(cfg.bet_offset_weight)
+        self.gamma = float(cfg.focal_gamma)
+        self.inference = str(cfg.bet_inference)
         if self.inference not in BET_INFERENCE:
             raise ValueError(f"bet_inference={self.inference!r}: choose one of {list(BET_INFERENCE)}")
         h = cfg.head_hidden

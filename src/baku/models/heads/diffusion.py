@@ -30,6 +30,7 @@ from einops import rearrange
 from baku.models.heads.base import ActionHead, masked_mean, register_head
 from baku.models.heads.chunks import fill_masked
 from baku.models.heads.ddpm import NoiseSchedule
+from baku.models.init import init_diffusion_denoiser
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -70,14 +71,16 @@ class Denoiser(nn.Module):
 class DiffusionHead(ActionHead):
     def __init__(self, in_dim: int, action_dim: int, chunk: int, cfg):
         super().__init__(in_dim, action_dim, chunk, cfg)
-        g = lambda k, d: getattr(cfg, k, d)  # noqa: E731
-        self.inference_steps = int(g("diffusion_inference_steps", 10))
-        self.sampler = str(g("diffusion_sampler", "ddim"))
+        self.inference_steps = int(cfg.diffusion_inference_steps)
+        self.sampler = str(cfg.diffusion_sampler)
         if self.sampler not in ("ddim", "ddpm"):
             raise ValueError(f"diffusion_sampler={self.sampler!r}: choose 'ddim' or 'ddpm'")
-        self.schedule = NoiseSchedule(int(g("diffusion_train_steps", 100)), float(g("diffusion_clip", 1.0)))
-        self.net = Denoiser(action_dim, chunk, in_dim, cfg.head_hidden, int(g("diffusion_layers", 2)),
-                            int(g("diffusion_heads", 2)), float(g("diffusion_dropout", 0.1)))
+        self.schedule = NoiseSchedule(int(cfg.diffusion_train_steps), float(cfg.diffusion_clip))
+        self.net = Denoiser(action_dim, chunk, in_dim, cfg.head_hidden, int(cfg.diffusion_layers),
+                            int(cfg.diffusion_heads), float(cfg.diffusion_dropout))
+
+    def init_own_weights(self) -> None:
+        init_diffusion_denoiser(self.net)
 
     def _eps(self, x: torch.Tensor, t: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
         """Flat chunks x [N, q*A] -> predicted noise [N, q*A] (fp32)."""

@@ -33,9 +33,9 @@ GMM_INFERENCE = ("mode", "sample", "mean")
 class GMMHead(ActionHead):
     def __init__(self, in_dim: int, action_dim: int, chunk: int, cfg):
         super().__init__(in_dim, action_dim, chunk, cfg)
-        self.modes = int(getattr(cfg, "gmm_modes", 5))
-        self.min_std = float(getattr(cfg, "gmm_min_std", 1e-4))
-        self.inference = str(getattr(cfg, "gmm_inference", "mode"))
+        self.modes = int(cfg.gmm_modes)
+        self.min_std = float(cfg.gmm_min_std)
+        self.inference = str(cfg.gmm_inference)
         if self.inference not in GMM_INFERENCE:
             raise ValueError(f"gmm_inference={self.inference!r}: choose one of {list(GMM_INFERENCE)}")
         h = cfg.head_hidden

@@ -43,16 +43,15 @@ class VQBeTHead(FittedHead):
 
     def __init__(self, in_dim: int, action_dim: int, chunk: int, cfg):
         super().__init__(in_dim, action_dim, chunk, cfg)
-        g = lambda k, d: getattr(cfg, k, d)  # noqa: E731
-        self.quantizers, self.codes = int(g("vqbet_quantizers", 2)), int(g("vqbet_codes", 16))
-        self.vq_cfg = {"latent": int(g("vqbet_latent", 256)), "hidden": int(g("vqbet_vqvae_hidden", 128)),
-                       "steps": int(g("vqbet_vqvae_steps", 3000)), "batch": int(g("vqbet_vqvae_batch", 2048)),
-                       "lr": float(g("vqbet_vqvae_lr", 1e-3)), "decay": 0.8, "commitment": 5.0, "seed": 0}
-        self.offset_weight = float(g("vqbet_offset_weight", 100.0))
-        self.gamma = float(g("focal_gamma", 2.0))
+        self.quantizers, self.codes = int(cfg.vqbet_quantizers), int(cfg.vqbet_codes)
+        self.vq_cfg = {"latent": int(cfg.vqbet_latent), "hidden": int(cfg.vqbet_vqvae_hidden),
+                       "steps": int(cfg.vqbet_vqvae_steps), "batch": int(cfg.vqbet_vqvae_batch),
+                       "lr": float(cfg.vqbet_vqvae_lr), "decay": 0.8, "commitment": 5.0, "seed": 0}
+        self.offset_weight = float(cfg.vqbet_offset_weight)
+        self.gamma = float(cfg.focal_gamma)
         # Reference weights: 5 for the primary code, 0.5 for the secondary (and any further) code.
         self.code_weights = [5.0] + [0.5] * (self.quantizers - 1)
-        self.inference = str(g("vqbet_inference", "sample"))
+        self.inference = str(cfg.vqbet_inference)
         if self.inference not in BET_INFERENCE:
             raise ValueError(f"vqbet_inference={self.inference!r}: choose one of {list(BET_INFERENCE)}")
         self.vq = ResidualVQVAE(self.out_dim, self.vq_cfg["latent"], self.vq_cfg["hidden"], self.quantizers,
