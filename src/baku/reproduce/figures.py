@@ -15,7 +15,12 @@ Which files count (each recorded with its ``machine``):
   episode to its horizon), with the ``--workers`` it ran with.
 - LIBERO: the training step alone at the preset's size (``benchmarks/train_throughput.py``, in the
   precision baku picks on that CPU), and evaluation env steps per second (``benchmarks/libero.py smoke``).
-- DMC: BAKU's training seconds per step at batch 128 (``baku compare dmc`` in ``benchmarks/dmc.py``).
+- DMC: training seconds per step at batch 128 of BAKU, RT-1 and MT-ACT, each at its preset's settings
+  (``baku compare dmc`` in ``benchmarks/dmc.py``).
+
+A training or evaluation figure is of one method (``Figure.method``) and estimates only that method's
+steps: RT-1's history of 6 and MT-ACT's ResNet-18 cost several times BAKU's step. The Meta-World and
+LIBERO figures are BAKU's, so a baseline's step there is unknown.
 """
 
 from __future__ import annotations
@@ -26,6 +31,8 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from baku.config.presets import ARCH_OVERRIDES
+from baku.reproduce import LABELS
 from baku.reproduce.plan import Estimate, Step, duration
 
 # The paper's appendix, "Training time", on one NVIDIA RTX A4000 (hours for the preset's steps).
@@ -62,6 +69,8 @@ class Figure:
     """What was measured, in words (amount, time, settings)."""
     amount: float = 0.0
     """How much was measured (the largest measurement is preferred)."""
+    method: str = "baku"
+    """The method trained or evaluated (data steps have no method)."""
 
     @property
     def machine(self) -> str:
@@ -159,9 +168,12 @@ def _dmc(root: Path, rel) -> list[Figure]:
     d, out = _load(f), []
     mach = _machine(d)
     for m in d.get("methods", []) if mach else []:
-        if m.get("arch") == "baku" and not m.get("overrides") and m.get("steps") and m.get("train_s"):
+        arch = m.get("arch")
+        at_preset = arch in ARCH_OVERRIDES and list(m.get("overrides") or []) == ARCH_OVERRIDES[arch]
+        if at_preset and m.get("steps") and m.get("train_s"):
             out.append(Figure("dmc", "train", m["train_s"] / m["steps"], "step", *mach, rel(f),
-                              f"{m['steps']:,} steps x 128 in {duration(m['train_s'])}", m["steps"]))
+                              f"{m.get('method', arch)}: {m['steps']:,} steps x 128 in {duration(m['train_s'])}",
+                              m["steps"], method=arch))
     return out
 
 
@@ -187,9 +199,10 @@ def _best(cands: list[Figure]) -> Figure | None:
 
 def estimate(step: Step, suite: str, machine: Machine, figs: list[Figure]) -> Estimate:
     """``step``'s seconds from a figure measured on ``machine``, else None with what is known instead."""
-    cands = [f for f in figs if f.suite == suite and f.stage == step.stage and step.units.get(f.unit)]
+    cands = [f for f in figs if f.suite == suite and f.stage == step.stage and step.units.get(f.unit)
+             and (not step.method or f.method == step.method)]
     paper = ""
-    if step.stage == "train":
+    if step.stage == "train" and step.method in ("", "baku"):  # the paper gives BAKU's training time only
         paper = f"; the paper reports ~{PAPER_TRAIN_HOURS[suite]:g} h on one {PAPER_GPU}"
     if machine.gpu:
         return Estimate(None, f"unknown on {machine.gpu}: no figure measured on a GPU is in benchmarks/results"
@@ -203,7 +216,8 @@ def estimate(step: Step, suite: str, machine: Machine, figs: list[Figure]) -> Es
         secs = other.seconds * step.units[other.unit]
         return Estimate(None, f"unknown on this CPU; measured on {other.machine}: {other.what}, so ~{duration(secs)} "
                         f"there ({other.source})" + paper)
-    return Estimate(None, "unknown: no figure for this step is measured in benchmarks/results" + paper)
+    of = f" of {LABELS[step.method]}" if step.method not in ("", "baku") else ""
+    return Estimate(None, f"unknown: no figure for this step{of} is measured in benchmarks/results" + paper)
 
 
 def fill(steps: list[Step], suite: str, machine: Machine, figs: list[Figure]) -> None:

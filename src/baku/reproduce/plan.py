@@ -31,6 +31,8 @@ class Settings:
     """LIBERO: a folder of the official ``<task>_demo.hdf5`` files to import instead of collecting."""
     tasks: str = ""
     """The task set (default: the paper's for the suite)."""
+    methods: tuple[str, ...] = ("baku", "rt1", "mtact")
+    """The methods trained and evaluated (``baku.reproduce.METHODS``), each on the same data and seeds."""
 
 
 @dataclass
@@ -59,6 +61,8 @@ class Step:
     units: dict[str, float] = field(default_factory=dict)
     """How much work, per unit a measured figure may be in: demo, step, episode, env step, task."""
     needs: str = ""
+    method: str = ""
+    """The method a training or evaluation step is of (its measured figures are that method's); '' for data."""
     estimate: Estimate = field(default_factory=lambda: Estimate(None, "unknown"))
 
     @property
@@ -76,20 +80,23 @@ def _json(path: Path) -> dict:
         return {}
 
 
-def dataset_complete(path: Path, demos: int) -> tuple[bool, str]:
+def dataset_complete(path: Path, demos: int, tasks: list[str] | None = None) -> tuple[bool, str]:
     """A collected dataset out of its ``.partial`` folder with ``demos`` demonstrations of every task it was
-    asked for, or the collection's recorded give-up on a task (``info.expert``: attempts ran out)."""
+    asked for, or the collection's recorded give-up on a task (``info.expert``: attempts ran out).
+    ``tasks``: judge only these (one of several collections into the dataset); default: every task it has."""
     index, meta = _json(path / "index.json"), _json(path / "meta.json")
+    what = "every task" if tasks is None else f"each of its {len(tasks)} tasks"
     if not index:
-        return False, f"{path}/index.json exists with {demos} demos per task"
+        return False, f"{path}/index.json exists with {demos} demos for {what}"
     info = meta.get("info", {})
     counts: dict[str, int] = {}
     for e in index.get("episodes", []):
         counts[e.get("task")] = counts.get(e.get("task"), 0) + 1
-    tasks = list(info.get("tasks_info", {})) or list(counts)
+    if tasks is None:
+        tasks = list(info.get("tasks_info", {})) or list(counts)
     short = [t for t in tasks if counts.get(t, 0) < demos and t not in info.get("expert", {})]
     if short:
-        return False, f"every task has {demos} demos ({len(tasks) - len(short)} of {len(tasks)} now)"
+        return False, f"{what} has {demos} demos ({len(tasks) - len(short)} of {len(tasks)} now)"
     return True, f"{len(tasks)} tasks collected"
 
 
