@@ -24,10 +24,12 @@ FLIPS = ["none", "vertical", "horizontal", "rotate180"]
 HDF5_DEFAULTS = {
     "libero": {"cameras": "agentview_rgb=agentview,eye_in_hand_rgb=eye_in_hand",
                "proprio": "joint_states,gripper_states", "flip": "vertical", "align": "shift",
-               "aligns": ["shift", "rerender", "none"]},
+               "aligns": ["shift", "rerender", "none"], "what": "official LIBERO HDF5 files",
+               "instruction_fallback": "the file name"},
     "robomimic": {"cameras": "every *_image key, named without the suffix",
                   "proprio": "robot0_eef_pos,robot0_eef_quat,robot0_gripper_qpos", "flip": "none", "align": "none",
-                  "aligns": ["none", "shift"]},
+                  "aligns": ["none", "shift"], "what": "robomimic HDF5 files",
+                  "instruction_fallback": "the env name, else the file name"},
 }
 ALIGN_HELP = {
     "shift": "pair actions[t] with obs[t-1] and drop each demo's first step (LIBERO stores obs after the action)",
@@ -53,7 +55,7 @@ def _common(p, src_help: str) -> None:
 
 def _hdf5_parser(sub, fmt: str) -> None:
     d = HDF5_DEFAULTS[fmt]
-    what = "official LIBERO HDF5 files" if fmt == "libero" else "robomimic HDF5 files"
+    what = d["what"]
     p = sub.add_parser(fmt, help=f"import {what}", description=f"Import {what} into a baku dataset.",
                        formatter_class=argparse.RawDescriptionHelpFormatter,
                        epilog="alignment (--align):\n" + "\n".join(_wrap(f"  {a:9s} ", ALIGN_HELP[a])
@@ -68,8 +70,8 @@ def _hdf5_parser(sub, fmt: str) -> None:
     p.add_argument("--align", choices=d["aligns"], help=f"which observation goes with actions[t] (default: "
                                                         f"{d['align']}; see below)")
     p.add_argument("--instruction-from", choices=["auto", "problem_info", "filename"], default="auto",
-                   help="where the instruction comes from (default: auto = problem_info, else " +
-                        ("the file name)" if fmt == "libero" else "the env name, else the file name)"))
+                   help=f"where the instruction comes from (default: auto = problem_info, else "
+                        f"{d['instruction_fallback']})")
     p.add_argument("--filter-key", help="only demos listed in mask/<KEY>, e.g. train (default: every demo)")
     p.add_argument("--max-demos", type=int, default=0, metavar="N", help="at most N demos per file (default: 0 = all)")
     p.set_defaults(func=run, format=fmt)

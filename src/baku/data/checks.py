@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from baku.data.store import DatasetError, EpisodeStore
+from baku.suites import get_suite, is_simulated
 
 
 def check_store(store: EpisodeStore, need: list[str]) -> None:
@@ -48,12 +49,14 @@ def check_store(store: EpisodeStore, need: list[str]) -> None:
 def check_widths(store: EpisodeStore) -> None:
     """Zero-padded mixed widths (DMC: states padded to 78, actions to 12) must be told apart.
 
-    Applies to DMC datasets and to any dataset whose episodes record ``meta.state_dim``: every episode
+    Applies to datasets of a suite that pads its widths (``Suite.padded_widths``: DMC) and to any dataset whose episodes record ``meta.state_dim``: every episode
     must record its true ``state_dim`` and ``action_dim``, the columns past them must be zero, and one
     instruction must not cover tasks of different widths (the policy could not tell which width it acts
     for). Raises DatasetError naming the episode."""
     metas = [e.get("meta") or {} for e in store.episodes]
-    if store.info.get("suite") != "dmc" and not any("state_dim" in m for m in metas):
+    suite = store.info.get("suite")
+    padded = is_simulated(suite) and get_suite(suite).padded_widths
+    if not padded and not any("state_dim" in m for m in metas):
         return
     by_instr: dict[str, tuple[int, int, str]] = {}
     for e, m in zip(store.episodes, metas):

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from baku.eval.outcome import RULES
-from baku.suites import _MODULES
+from baku.suites import _MODULES, run_suite
 from baku.suites.base import SuiteError
 
 SIMULATED = tuple(_MODULES)  # every suite with a simulator module (metaworld, libero)
@@ -64,9 +64,8 @@ class EvalConfig:
 
 def checkpoint_suite(policy) -> tuple[str, dict]:
     """(suite name, dataset info) of a policy; SuiteError if it is not from a simulated suite."""
-    suite = policy.cfg.suite
     info = (policy.meta.get("dataset") or {}).get("info") or {}
-    suite = info.get("suite", suite) if suite in ("custom", "") else suite
+    suite = run_suite(policy.cfg.suite, info.get("suite", policy.cfg.suite))
     if suite not in SIMULATED:
         raise SuiteError(f"checkpoint {policy.meta.get('path')} was trained on suite {suite!r}; baku eval runs "
                          f"simulated suites: {', '.join(SIMULATED)} (use the suite's own tools for others)")
@@ -113,12 +112,12 @@ def plan(policy, cfg: EvalConfig) -> dict[str, Any]:
     unknown = [t for t in tasks if t not in trained]
     if unknown:
         raise SuiteError(f"the checkpoint was not trained on {', '.join(unknown)}; its tasks: {', '.join(trained)}")
-    episodes = getattr(suite, "default_episodes", 10) if cfg.episodes is None else cfg.episodes
+    episodes = suite.default_episodes if cfg.episodes is None else cfg.episodes
     if episodes < 1:
         raise SuiteError("--episodes must be >= 1")
     if cfg.success not in RULES:
         raise SuiteError(f"success rule {cfg.success!r}: choose 'any' or 'last'")
-    max_h = int(getattr(suite, "max_horizon", 500))
+    max_h = int(suite.max_horizon)
     if not 0 <= cfg.horizon <= max_h:
         raise SuiteError(f"--horizon must be in [1, {max_h}] ({suite_name} episodes run at most {max_h} steps), "
                          "or 0 for per-task")
@@ -135,19 +134,17 @@ def plan(policy, cfg: EvalConfig) -> dict[str, Any]:
             "starts": starts,
             "instructions": {t: suite.task(t).instruction for t in tasks},
             # DMC has no success: its episodes are scored by return / return_scale (baku.eval.stats)
-            "metric": getattr(suite, "metric", "success"), "return_scale": float(getattr(suite, "return_scale", 1.0))}
+            "metric": suite.metric, "return_scale": float(suite.return_scale)}
 
 
 def render_setting(suite, info: dict, cfg: EvalConfig) -> str:
     """The setting episodes render with: the dataset's (``info["render"]``; a dataset that records none was
     rendered with the suite's ``default_render``, Meta-World ``fast``, LIBERO ``benchmark``). An explicit
     ``cfg.render`` must be one of the suite's settings and, unless ``cfg.render_mismatch``, the dataset's."""
-    from baku.suites.render import RENDER_SETTINGS
-
-    trained = info.get("render") or getattr(suite, "default_render", "fast")
+    trained = info.get("render") or suite.default_render
     if cfg.render in (None, ""):
         return trained
-    valid = tuple(getattr(suite, "render_settings", RENDER_SETTINGS))
+    valid = tuple(suite.render_settings)
     if cfg.render not in valid:
         raise SuiteError(f"unknown {suite.name} render setting {cfg.render!r}; choose one of {', '.join(valid)}")
     if cfg.render != trained and not cfg.render_mismatch:
@@ -163,9 +160,8 @@ def _check_cameras(policy, suite, suite_name: str, tasks: list[str], cams: list[
     if not IMAGE_SIZES[0] <= image_size <= IMAGE_SIZES[1]:
         raise SuiteError(f"{where}: {suite_name} envs render square images of {IMAGE_SIZES[0]} to {IMAGE_SIZES[1]} "
                          "pixels")
-    cameras_for = getattr(suite, "cameras_for", None)
-    for t in tasks if cameras_for is not None else []:
-        have = list(cameras_for(t))
+    for t in tasks:
+        have = list(suite.cameras_for(t))
         missing = [c for c in cams if c not in have]
         if missing:
             raise SuiteError(f"{where} does not match {suite_name}: task {t} renders cameras {', '.join(have)}, not "
@@ -176,7 +172,7 @@ def env_slots(suite, cfg: EvalConfig, n_jobs: int) -> tuple[int, int]:
     """(env slots, worker processes) for ``n_jobs`` episodes; at most ``suite.envs_per_process`` envs per
     process (workers=0: this process). SuiteError when an explicit ``envs`` needs more processes."""
     n_slots = max(1, min(n_jobs, cfg.envs or 10))
-    cap = getattr(suite, "envs_per_process", None)
+    cap = suite.envs_per_process
     if cap:
         limit = cap * max(1, cfg.workers)
         if cfg.envs > limit:

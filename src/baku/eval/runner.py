@@ -75,7 +75,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     p = plan(policy, cfg)
     shard = parse_shard(cfg.shard)
     exact = cfg.exact if cfg.exact is not None else (shard is not None or
-                                                     getattr(p["suite_obj"], "envs_per_process", None) == 1)
+                                                     p["suite_obj"].envs_per_process == 1)
     if shard is not None and not exact:
         raise SuiteError("sharded evaluation uses exact (per-env) inference, so that the merged numbers equal an "
                          "unsharded run's; drop --no-exact")

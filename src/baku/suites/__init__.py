@@ -24,5 +24,16 @@ def get_suite(name: str) -> Suite:
     return _base.get_suite(name)
 
 
+def run_suite(config_suite: str, dataset_suite: str | None) -> str | None:
+    """The suite a run's data comes from: the config's, or the dataset's where the config names none (the
+    ``custom`` presets such as ``tiny`` take whatever dataset they are given)."""
+    return dataset_suite if config_suite in ("custom", "") else config_suite
+
+
+def is_simulated(name: str | None) -> bool:
+    """Whether ``name`` is a suite of this registry (one with a simulator), not data of another source."""
+    return name in _MODULES or name in _base._SUITES
+
+
 __all__ = ["DEMO_SEEDS", "EVAL_SEEDS", "Suite", "SuiteEnv", "SuiteError", "TaskInfo", "demo_seed", "eval_seed",
-           "get_suite"]
+           "get_suite", "is_simulated", "run_suite"]

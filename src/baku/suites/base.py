@@ -27,6 +27,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from baku.suites.render import RENDER_SETTINGS
+
 # Demonstration seeds are [0, 1e6); evaluation seeds start at 1e9. Disjoint by construction.
 DEMO_SEEDS = range(0, 1_000_000)
 EVAL_SEEDS = range(1_000_000_000, 1_000_000_000 + 1_000_000)
@@ -85,8 +87,18 @@ class SuiteEnv(abc.ABC):
         (what ``baku collect --after-success hold`` records after the first success)."""
         raise SuiteError(f"{type(self).__name__} has no hold action: collect with --after-success expert")
 
+    _renderer: Any = None
+    """A renderer with ``close()`` (``baku.suites.render.CameraRenderer``), released before the simulator."""
+    _env: Any = None
+    """The simulator's env, closed last."""
+
     def close(self) -> None:
-        pass
+        if self._renderer is not None:
+            self._renderer.close()
+        try:
+            self._env.close()
+        except Exception:  # noqa: BLE001  a simulator that was never started, or a dead context at exit
+            pass
 
 
 class Suite(abc.ABC):
@@ -103,6 +115,22 @@ class Suite(abc.ABC):
     envs_per_process: int | None = None
     """At most this many live envs in one process (None: no limit). robosuite (LIBERO) keeps one
     render context per process; a second one in the same process failed on our machines."""
+
+    metric: str = "success"
+    """How evaluation scores an episode: ``success`` (the per-step flag, ``baku.eval.outcome``) or ``return``
+    (the sum of ``info["reward"]`` over the full horizon, reported divided by ``return_scale``)."""
+    return_scale: float = 1.0
+    """The return that counts as 1 (DMC: 1000), for ``metric = "return"``."""
+    rl_experts: bool = False
+    """Demonstrations come from trained RL experts (``baku experts``) run for the full horizon, not from
+    scripted experts stopped after their first success."""
+    padded_widths: bool = False
+    """Tasks of different state / action widths are zero-padded to one width; every episode records its true
+    widths (``baku.data.checks.check_widths``)."""
+    render_settings: tuple[str, ...] = RENDER_SETTINGS
+    """Render settings ``make_env(render=...)`` accepts (``baku.suites.render``)."""
+    default_render: str = "fast"
+    """The render setting of a dataset that records none."""
 
     collect_tail: int = 5
     """``baku collect --tail`` when none is given: steps recorded after the expert's first success."""

@@ -161,14 +161,6 @@ class DMCEnv(SuiteEnv):
                              "and collect with --experts DIR")
         return pad(np.clip(np.asarray(self.expert(self._state), np.float32), -1, 1), MAX_ACTION_DIM)
 
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-        try:
-            self._env.close()
-        except Exception:  # noqa: BLE001
-            pass
-
 
 class DMCSuite(Suite):
     name = "dmc"
@@ -181,8 +173,8 @@ class DMCSuite(Suite):
     """The evaluator scores episodes by normalized return (return / ``return_scale``), not success."""
     return_scale = 1000.0
     state_dim = MAX_STATE_DIM
-    rl_experts = True
-    """Demonstrations come from trained RL experts (``baku experts dmc``), run for the full horizon."""
+    rl_experts = True  # trained with ``baku experts dmc``
+    padded_widths = True  # states to MAX_STATE_DIM, actions to MAX_ACTION_DIM
 
     def task_names(self) -> list[str]:
         return list(TASKS)

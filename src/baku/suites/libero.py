@@ -177,11 +177,8 @@ class LiberoEnv(SuiteEnv):
                          "(import them with `baku import libero`)")
 
     def close(self) -> None:
-        try:
-            self._env.close()
-        except Exception:  # noqa: BLE001
-            pass
-        self._render.close()
+        super().close()
+        self._render.close()  # after the env: robosuite hands its render context back as it closes
 
 
 class LiberoSuite(Suite):

@@ -196,14 +196,6 @@ class MetaWorldEnv(SuiteEnv):
         # object stays grasped and an open hand stays open.
         return np.array([0.0, 0.0, 0.0, float(np.asarray(last).reshape(-1)[3])], np.float32)
 
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-        try:
-            self._env.close()
-        except Exception:  # noqa: BLE001
-            pass
-
 
 class MetaWorldSuite(Suite):
     name = "metaworld"

@@ -337,8 +337,9 @@ def _background_eval(cfg: Config, run_dir: Path, data_suite: str):
         return None
     from baku.eval.background import BackgroundEval
     from baku.eval.runner import SIMULATED
+    from baku.suites import run_suite
 
-    suite = data_suite if cfg.suite in ("custom", "") else cfg.suite
+    suite = run_suite(cfg.suite, data_suite)
     if suite not in SIMULATED:
         raise ConfigError(f"train.eval_every={t.eval_every}: suite {suite!r} has no simulator here; "
                           f"evaluation during training runs for {', '.join(SIMULATED)} (set train.eval_every=0)")

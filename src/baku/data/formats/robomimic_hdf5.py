@@ -75,6 +75,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "align": "shift",
         "fps": 20,  # LIBERO's control frequency
         "action_meaning": ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"],
+        "suite": "libero",  # the simulated suite the files come from
+        "rerender": True,  # its simulator re-renders them (--align rerender, baku.data.formats.libero_rerender)
     },
     "robomimic": {
         "cameras": None,  # every *_image key
@@ -83,6 +85,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "align": "none",
         "fps": 20,
         "action_meaning": [],
+        "suite": None,
+        "rerender": False,
     },
 }
 
@@ -111,7 +115,7 @@ class Hdf5Options:
         align = self.align or p["align"]
         if align not in ALIGNS:
             raise DatasetError(f"unknown alignment {align!r}; choose one of {', '.join(ALIGNS)}")
-        if align == "rerender" and self.preset != "libero":
+        if align == "rerender" and not p["rerender"]:
             raise DatasetError("--align rerender needs the LIBERO simulator: only for 'baku import libero'")
         # Re-rendered frames come from the suite the right way up: no flip applies.
         flip = "none" if align == "rerender" else (self.flip or p["flip"])
@@ -206,8 +210,8 @@ def import_hdf5(src: str | Path, out: str | Path, opts: Hdf5Options | None = Non
     meta = {"source": opts.preset, "fps": preset["fps"], "import": settings, "image_size": image_size or 0,
             "action_meaning": preset["action_meaning"], "alignment": ALIGN_NOTES[opts.align],
             "tasks_info": {**existing_info(out).get("tasks_info", {}), **tasks}}
-    if opts.preset == "libero":
-        meta["suite"], meta["render"] = "libero", render
+    if preset["suite"] is not None:
+        meta["suite"], meta["render"] = preset["suite"], render
     written = skipped = 0
     try:
         with DatasetWriter(out, meta=meta) as w, w.rollback_on_error():  # a failed append: as it was
