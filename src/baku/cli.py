@@ -8,12 +8,10 @@ import argparse  # noqa: F401  (build_parser returns an argparse.ArgumentParser)
 import importlib
 import sys
 
+from baku.errors import BakuError, UserError  # noqa: F401  (UserError: the commands import it from here)
+
 COMMANDS = ["train", "info", "act", "synth", "collect", "eval", "serve", "record", "ablate", "compare", "demo",
             "import_data", "export_data", "experts", "reproduce"]
-
-
-class UserError(Exception):
-    """An error caused by input; printed as one line, without a traceback."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,13 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from baku.config import ConfigError
-    from baku.data.store import DatasetError
-    from baku.errors import CheckpointError
-
     try:
         return int(args.func(args) or 0)
-    except (UserError, ConfigError, DatasetError, CheckpointError, FileNotFoundError) as e:
+    except (BakuError, FileNotFoundError) as e:  # bad input: one line, no traceback
         print(f"baku {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

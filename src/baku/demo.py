@@ -28,6 +28,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from baku.errors import BakuError
+
 DEFAULT_STEPS = 3000
 DEFAULT_DEMOS = 20
 DEFAULT_MINUTES = 25.0
@@ -89,7 +91,7 @@ def _stage(name: str, timings: dict, fn):
     return out
 
 
-class BudgetError(ValueError):
+class BudgetError(BakuError, ValueError):
     """A --minutes / --steps combination that cannot run (the message names the option)."""
 
 

@@ -63,8 +63,7 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from baku.cli import UserError
-    from baku.demo import BudgetError, DemoConfig, run_demo
-    from baku.suites.base import SuiteError
+    from baku.demo import DemoConfig, run_demo
     from baku.suites.render import RenderBackendError
 
     from baku.commands.options import processes
@@ -77,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
                     overrides=tuple(args.overrides), progress=not args.no_progress)
     try:
         s = run_demo(dc)
-    except (SuiteError, RenderBackendError, BudgetError) as e:
+    except RenderBackendError as e:  # no working GL backend: the message says how to get one
         raise UserError(str(e)) from None
     lo, hi = s["mean_ci95"]
     print()

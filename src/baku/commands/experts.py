@@ -54,7 +54,6 @@ def parse_budgets(text: str) -> dict[str, int]:
 def run(args: argparse.Namespace) -> int:
     from baku.cli import UserError
     from baku.experts.train import ExpertConfig, train_experts
-    from baku.suites.base import SuiteError
 
     try:
         cfg = ExpertConfig(tasks=args.tasks, out=args.out, budget=args.budget, budgets=parse_budgets(args.budgets),
@@ -64,8 +63,6 @@ def run(args: argparse.Namespace) -> int:
         if min(cfg.eval_every, cfg.eval_episodes, cfg.jobs, cfg.hidden, cfg.batch, cfg.update_every) < 1:
             raise UserError("--eval-every, --eval-episodes, --jobs, --hidden, --batch and --update-every must be >= 1")
         results = train_experts(cfg)
-    except SuiteError as e:
-        raise UserError(str(e)) from None
     except KeyboardInterrupt:
         print(f"baku experts: interrupted; re-run the same command to resume from the checkpoints in {args.out}")
         return 130

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse  # noqa: F401  (parse_known_args overrides argparse's)
 import textwrap
 
-from baku.cli import UserError
 from baku.commands.options import Parser, RawHelpFormatter
 
 
@@ -57,12 +56,8 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from baku.data.formats.lerobot_export import export_lerobot
-    from baku.data.store import DatasetError
 
-    try:
-        out = export_lerobot(args.dataset, args.out, image_format=args.image_format, fps=args.fps or None,
-                             codec=args.codec, crf=args.crf, robot_type=args.robot_type)
-    except DatasetError as e:
-        raise UserError(str(e)) from None
+    out = export_lerobot(args.dataset, args.out, image_format=args.image_format, fps=args.fps or None,
+                         codec=args.codec, crf=args.crf, robot_type=args.robot_type)
     print(f"wrote {out} (LeRobot v3.0, images as {args.image_format})")
     return 0

@@ -106,28 +106,24 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from baku.data.formats.common import parse_list, parse_mapping
-    from baku.data.store import DatasetError
 
     if args.image_size < 0 or args.max_demos < 0:
         raise UserError("--image-size and --max-demos/--max-episodes must be >= 0")
-    try:
-        common = dict(cameras=parse_mapping(args.cameras), proprio=parse_list(args.proprio),
-                      image_size=args.image_size or None, instruction=args.instruction)
-        if args.format == "lerobot":
-            from baku.data.formats.lerobot import LeRobotOptions, import_lerobot
+    common = dict(cameras=parse_mapping(args.cameras), proprio=parse_list(args.proprio),
+                  image_size=args.image_size or None, instruction=args.instruction)
+    if args.format == "lerobot":
+        from baku.data.formats.lerobot import LeRobotOptions, import_lerobot
 
-            opts = LeRobotOptions(**common, action=args.action, state=parse_list(args.state), flip=args.flip,
-                                  max_episodes=args.max_demos or None)
-            summary = import_lerobot(args.src, args.out, opts)
-        else:
-            from baku.data.formats.robomimic_hdf5 import Hdf5Options, import_hdf5
+        opts = LeRobotOptions(**common, action=args.action, state=parse_list(args.state), flip=args.flip,
+                              max_episodes=args.max_demos or None)
+        summary = import_lerobot(args.src, args.out, opts)
+    else:
+        from baku.data.formats.robomimic_hdf5 import Hdf5Options, import_hdf5
 
-            opts = Hdf5Options(**common, preset=args.format, state=parse_list(args.state) or [], flip=args.flip,
-                               align=args.align, instruction_from=args.instruction_from,
-                               filter_key=args.filter_key, max_demos=args.max_demos or None)
-            summary = import_hdf5(args.src, args.out, opts)
-    except DatasetError as e:
-        raise UserError(str(e)) from None
+        opts = Hdf5Options(**common, preset=args.format, state=parse_list(args.state) or [], flip=args.flip,
+                           align=args.align, instruction_from=args.instruction_from,
+                           filter_key=args.filter_key, max_demos=args.max_demos or None)
+        summary = import_hdf5(args.src, args.out, opts)
     if args.json:
         print(json.dumps(summary))
     else:

@@ -9,8 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from baku.errors import BakuError
 
-class ConfigError(ValueError):
+
+class ConfigError(BakuError, ValueError):
     """A config key or value is invalid; the message names it."""
 
 

@@ -42,12 +42,14 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from baku.errors import BakuError
+
 FORMAT = "baku-episodes"
 FORMAT_VERSION = 1
 LOWDIM_KEYS = ("actions", "proprio", "state")
 
 
-class DatasetError(ValueError):
+class DatasetError(BakuError, ValueError):
     """A dataset (or an episode offered to one) is malformed; the message names the episode and key."""
 
 

@@ -29,12 +29,13 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from baku.errors import BakuError
 from baku.suites.base import SuiteError
 
 PART_GLOB = "shard-*-of-*.json"
 
 
-class MergeError(ValueError):
+class MergeError(BakuError, ValueError):
     """Parts that cannot be merged; the message names the part files and what differs."""
 
 

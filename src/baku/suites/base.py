@@ -27,6 +27,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from baku.errors import BakuError
+
 from baku.suites.render import RENDER_SETTINGS
 
 # Demonstration seeds are [0, 1e6); evaluation seeds start at 1e9. Disjoint by construction.
@@ -34,7 +36,7 @@ DEMO_SEEDS = range(0, 1_000_000)
 EVAL_SEEDS = range(1_000_000_000, 1_000_000_000 + 1_000_000)
 
 
-class SuiteError(ValueError):
+class SuiteError(BakuError, ValueError):
     """Bad suite input (unknown task, camera, render setting); the message lists valid choices."""
 
 
