@@ -16,12 +16,12 @@ import json
 import math
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 import torch.distributed as dist
 
-from baku import kernels
 from baku.config import Config, ConfigError, dumps, from_dict  # noqa: F401
 from baku.models.arch import check_arch
 from baku.train import checkpoint as ckpt
@@ -30,8 +30,7 @@ from baku.train.build import build, fingerprint
 from baku.train.contention import governor_for, loader_worker_pids
 from baku.train.loader import BatchStream
 from baku.train.logger import RunLogger
-from baku.train.memory import retain_freed_memory
-from baku.train.precision import resolve_precision
+from baku.train.setup import configure_runtime
 
 
 def device_type(device_pref: str) -> str:
@@ -132,19 +131,16 @@ def train(cfg: Config, resume: str | os.PathLike | None = None, max_steps: int |
     else:
         name = cfg.train.run_name or f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
         run_dir = Path(cfg.train.out_dir) / name
+    runtime = configure_runtime(cfg, device, world)
+    # The run's config records the resolved precision (config.json, checkpoints; autocast() reads it); the
+    # caller's config keeps what it asked for.
+    cfg = replace(cfg, train=replace(cfg.train, precision=runtime.precision.precision))
     t = cfg.train
-    threads = t.threads or max(1, (os.cpu_count() or 2) // world - cfg.data.num_workers)
-    torch.set_num_threads(threads)
     # Fewer threads while other processes keep cores busy: a spinning OpenMP team stalls beside them.
-    gov = governor_for(t.adapt_threads and device.type == "cpu" and world == 1, threads, cfg.data.num_workers,
-                       lambda: loader_worker_pids(stream))
-    if t.retain_memory and device.type == "cpu":
-        retain_freed_memory()
-    chosen = resolve_precision(t.precision, device, t.fused_kernels)  # 'auto' -> bf16 or fp32 for this CPU/GPU
-    t.precision = chosen.precision  # what config.json records and autocast() reads
-    kernels.set_enabled(chosen.fused_kernels != "off")
+    gov = governor_for(t.adapt_threads and device.type == "cpu" and world == 1, runtime.threads,
+                       cfg.data.num_workers, lambda: loader_worker_pids(stream))
     if rank == 0:
-        print(chosen.log_line(), flush=True)
+        print(runtime.precision.log_line(), flush=True)
     rng.seed_all(t.seed)
     built = build(cfg)
     model = built.model.to(device)
