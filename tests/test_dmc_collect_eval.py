@@ -93,11 +93,37 @@ def test_collect_resumes_with_the_next_seed(dataset, experts, tmp_path):
 
 
 def test_missing_expert_fails_before_writing(tmp_path, experts):
-    with pytest.raises(FileNotFoundError, match="baku experts dmc --tasks walker_walk"):
-        collect(CollectConfig(suite="dmc", tasks="walker_walk", demos=1, out=str(tmp_path / "d"), images=False,
-                              experts=str(experts)), progress=False)
+    from baku.experts.expert_files import ExpertFileError
+
+    with pytest.raises(ExpertFileError, match=f"1 of 2 tasks: no expert for walker_walk in {experts}.*"
+                                              f"baku experts dmc --tasks walker_walk --out {experts}"):
+        collect(CollectConfig(suite="dmc", tasks="reacher_easy,walker_walk", demos=1, out=str(tmp_path / "d"),
+                              images=False, experts=str(experts)), progress=False)
     assert not (tmp_path / "d.partial" / "index.json").exists()
 
+
+
+def test_a_second_collection_adds_tasks_from_another_expert_source(tmp_path, experts):
+    """Tasks collected into one dataset from two expert folders: the first task's episodes stay as they were,
+    and each task records the source and checksum of the expert that made its demonstrations."""
+    import shutil
+
+    other = tmp_path / "other-experts"
+    shutil.copytree(experts / "reacher_easy", other / "reacher_easy")
+    out = tmp_path / "d"
+    collect(CollectConfig(suite="dmc", tasks="cartpole_balance", demos=1, out=str(out), images=False,
+                          experts=str(experts)), progress=False)
+    first = EpisodeStore(out).episode(0).actions.copy()
+    collect(CollectConfig(suite="dmc", tasks="reacher_easy", demos=1, out=str(out), images=False,
+                          experts=str(other)), progress=False)
+    ds = EpisodeStore(out)
+    assert sorted(ds.tasks) == ["cartpole_balance", "reacher_easy"] and len(ds) == 2
+    np.testing.assert_array_equal(ds.episode(0).actions, first)
+    made_by = {t: ds.info["tasks_info"][t]["experts"] for t in ds.tasks}
+    assert made_by["cartpole_balance"]["source"] == str(experts)
+    assert made_by["reacher_easy"]["source"] == str(other)
+    recorded = json.loads((experts / "reacher_easy" / "expert.json").read_text())["sha256"]
+    assert made_by["reacher_easy"]["sha256"] == recorded != made_by["cartpole_balance"]["sha256"]
 
 @pytest.fixture(scope="module")
 def run(dataset, tmp_path_factory):

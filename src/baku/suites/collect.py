@@ -233,13 +233,20 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
                 "images": cfg.images}
     if cfg.starts:
         settings["starts"] = cfg.starts
+    rl = bool(getattr(suite, "rl_experts", False))
+    tasks_info = {t: asdict(suite.task(t)) for t in cfg.tasks}
+    if rl:  # which expert made each task's demos: a dataset may gather tasks collected from several sources
+        from baku.experts.expert_files import locate
+
+        source = str(cfg.experts or SHIPPED)
+        for t in cfg.tasks:
+            tasks_info[t]["experts"] = {"source": source, "sha256": locate(source, t)[1].get("sha256")}
     info = {**settings, "fps": suite.fps, "action_meaning": suite.action_meaning,
             "source": f"baku collect {cfg.suite} ("
-                      + (f"RL experts from {cfg.experts or SHIPPED})" if getattr(suite, "rl_experts", False)
-                         else "scripted experts)"), "goal_observable": True,
+                      + ("RL experts; each task's in tasks_info)" if rl else "scripted experts)"), "goal_observable": True,
             "image_orientation": "rotated 180 degrees from MuJoCo's buffer (physically correct)",
             "seeds": "demo seeds per task: 0, 1, 2, ... (range [0, 1e6)); evaluation uses [1e9, 1e9 + 1e6)",
-            "tasks_info": {t: asdict(suite.task(t)) for t in cfg.tasks}}
+            "tasks_info": tasks_info}
     writer = DatasetWriter(cfg.out, meta=None)
     old = writer.meta.get("info", {})
     before = dict(old)
