@@ -61,5 +61,6 @@ def test_paced_act_variants_parse(import_benchmark):
     assert pa.parse_variants("onnx;onnx:threads=1,spin=0;onnx:prewarm_ms=8;torch") == [
         ("onnx", "onnx", {}), ("onnx:threads=1,spin=0", "onnx", {"threads": 1, "spin": 0}),
         ("onnx:prewarm_ms=8", "onnx", {"prewarm_ms": 8.0}), ("torch", "torch", {})]
-    with pytest.raises(ValueError, match="unknown key 'spinning'"):
+    assert pa.parse_variants("onnx:stop_spin=1")[0][2] == {"stop_spin": 1}
+    with pytest.raises(ValueError, match="unknown key .spinning."):
         pa.parse_variants("onnx:spinning=0")

@@ -47,6 +47,8 @@ def test_auto_is_the_default_and_runs_onnx(ck, no_env):
     pol = Policy.from_checkpoint(ck, log=lines.append)
     assert pol.runtime == "onnx" and pol.runtime_note is None and lines == []  # cached: nothing to say
     assert pol.describe()["accepts_new_instructions"] is True
+    opts = pol.backend.net.session.get_session_options()  # idle workers stop spinning between paced requests
+    assert opts.get_session_config_entry("session.force_spinning_stop") == "1"
     ref = Policy.from_checkpoint(ck, runtime="torch")
     assert ref.runtime == "torch" and ref.backend is None
     for t in range(3):
