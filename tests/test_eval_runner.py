@@ -257,11 +257,9 @@ class FakePolicy:
 
 @pytest.fixture
 def fakesim(monkeypatch):
-    from baku.eval import plan
     from baku.suites import base
 
     monkeypatch.setitem(base._SUITES, "fakesim", FakeSuite)
-    monkeypatch.setattr(plan, "SIMULATED", (*plan.SIMULATED, "fakesim"))
     FakeEnv.live = FakeEnv.most_live = 0
 
 
@@ -271,11 +269,11 @@ def _run(policy, **kw):
     return evaluate_policy(policy, EvalConfig(**{"workers": 0, "videos": 0, "progress": False, **kw}))
 
 
-def test_simulated_suites_come_from_the_registry():
-    from baku.eval.runner import SIMULATED
-    from baku.suites import _MODULES
+def test_simulated_suites_come_from_the_registry(fakesim):
+    from baku.suites import _MODULES, is_simulated, suite_names
 
-    assert set(SIMULATED) == set(_MODULES) and "metaworld" in SIMULATED  # and libero, once registered
+    assert suite_names()[:len(_MODULES)] == list(_MODULES) and "fakesim" in suite_names()
+    assert is_simulated("fakesim") and not is_simulated("xarm")
 
 
 def test_protocol_from_the_suite_and_tasks_from_tasks_info(fakesim):

@@ -87,11 +87,9 @@ class ScriptedPolicy:
 
 @pytest.fixture
 def scripted(monkeypatch):
-    from baku.eval import plan
     from baku.suites import base
 
     monkeypatch.setitem(base._SUITES, "scripted", ScriptedSuite)
-    monkeypatch.setattr(plan, "SIMULATED", (*plan.SIMULATED, "scripted"))
     return ScriptedPolicy()
 
 

@@ -16,7 +16,16 @@ from pathlib import Path
 
 from baku.config import ARCH_OVERRIDES, Config, apply_overrides, model_size_overrides, to_dict
 
-SUITE_COLUMN = {"libero": 0, "metaworld": 1, "dmc": 2}
+PAPER_COLUMNS = ("LIBERO-90", "Meta-World", "DMC")
+"""The paper's columns of ``Row.paper``; a suite says which is its own (``Suite.paper_column``)."""
+
+
+def paper_column(suite: str | None) -> int | None:
+    """Index in ``Row.paper`` of ``suite``'s figures; None for a suite the paper has no figures for (and for
+    data of no simulated suite)."""
+    from baku.suites import is_simulated, suite_type
+
+    return suite_type(suite).paper_column if is_simulated(suite) else None
 
 
 @dataclass
@@ -96,7 +105,7 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print,
     from baku.train.loop import train
 
     out.mkdir(parents=True, exist_ok=True)
-    col = SUITE_COLUMN.get(base.suite)
+    col = paper_column(base.suite)
     table = out / f"ablation_{group}.json"
     prev = json.loads(table.read_text()) if table.exists() else {}
     results = {"group": group, "suite": base.suite, "steps": base.train.steps, "dataset": base.data.path,

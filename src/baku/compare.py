@@ -13,7 +13,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-from baku.ablate import GROUPS, SUITE_COLUMN, Row, run_group
+from baku.ablate import GROUPS, PAPER_COLUMNS, Row, paper_column, run_group
 from baku.config import Config, ConfigError
 from baku.models.arch import ARCHITECTURES
 
@@ -57,8 +57,8 @@ def run_compare(base: Config, out: Path, eval_kw: dict | None, extra: dict[str, 
                       "tasks": {t: {"rate": r["rate"], "ci95": r["ci95"], "episodes": r["episodes"]}
                                 for t, r in ev["tasks"].items()}})
         methods.append(m)
-    result = {"suite": base.suite, "paper_column": {0: "LIBERO-90", 1: "Meta-World", 2: "DMC"}.get(
-              SUITE_COLUMN.get(base.suite)), "dataset": base.data.path, "steps": base.train.steps,
+    col = paper_column(base.suite)
+    result = {"suite": base.suite, "paper_column": None if col is None else PAPER_COLUMNS[col], "dataset": base.data.path, "steps": base.train.steps,
               "batch_size": base.train.batch_size, "seed": base.train.seed, "methods": methods}
     (out / "compare.json").write_text(json.dumps(result, indent=2))
     (out / "compare.md").write_text(markdown(result))

@@ -6,13 +6,14 @@ import argparse
 
 
 def add_parser(sub) -> None:
+    from baku.suites import suite_names
     from baku.suites.metaworld_tasks import START_PROTOCOLS
     from baku.suites.render import RENDER_SETTINGS
 
     p = sub.add_parser("collect", help="record scripted-expert demonstrations (Meta-World) into a dataset",
                        description="Record scripted-expert demonstrations into a baku dataset. Resumable: re-run "
                                    "the same command after an interruption to continue.")
-    p.add_argument("suite", choices=["metaworld", "dmc", "libero"],
+    p.add_argument("suite", choices=suite_names(),
                    help="simulated suite (dmc: from RL experts, the ones baku ships or yours from `baku experts dmc`, state only; libero: "
                         "scripted planners, one <task>_demo.hdf5 per task in LIBERO's official layout, "
                         "docs/libero.md)")
@@ -62,23 +63,31 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from baku.suites import get_suite
+
+    suite = get_suite(args.suite)
+    return _PIPELINES[suite.collector](args, suite)
+
+
+def _tasks(args: argparse.Namespace, suite) -> str | list[str]:
+    return args.tasks or suite.collect_tasks or suite.task_names()
+
+
+def run_experts(args: argparse.Namespace, suite) -> int:
+    """The suite env's experts (scripted, or trained RL experts for ``Suite.rl_experts``) into a baku dataset."""
     from baku.cli import UserError
 
-    if args.suite == "libero":
-        return run_libero(args)
-    from baku.suites.render import RENDER_SETTINGS
-
-    if (args.render or "fast") not in RENDER_SETTINGS:
-        raise UserError(f"--render {args.render!r}: choose one of {', '.join(RENDER_SETTINGS)}")
+    render = args.render or suite.default_render
+    if render not in suite.render_settings:
+        raise UserError(f"--render {args.render!r}: choose one of {', '.join(suite.render_settings)}")
     from baku.suites.collect import CollectConfig, collect
 
-    dmc = args.suite == "dmc"  # state only unless asked otherwise: DMC policies run on states
-    cfg = CollectConfig(suite=args.suite, tasks=args.tasks or "paper", demos=args.demos or (500 if dmc else 35),
-                        image_size=args.image_size or 84, out=args.out, workers=args.workers,
-                        render=args.render or "fast", max_attempts=args.max_attempts,
+    cfg = CollectConfig(suite=args.suite, tasks=_tasks(args, suite), demos=args.demos or suite.collect_demos,
+                        image_size=args.image_size or suite.collect_image_size, out=args.out, workers=args.workers,
+                        render=render, max_attempts=args.max_attempts,
                         camera=args.camera, tail=args.tail, after_success=args.after_success,
-                        images=not (args.no_images or dmc),
-                        experts=args.experts if dmc else "", starts=args.starts)
+                        images=suite.collect_images and not args.no_images,
+                        experts=args.experts if suite.rl_experts else "", starts=args.starts)
     summary = _guarded(lambda: collect(cfg, progress=not args.no_progress), f"in {args.out}.partial")
     if summary is None:
         return 130
@@ -102,12 +111,14 @@ def _guarded(run_collection, kept_where: str) -> dict | None:
         return None
 
 
-def run_libero(args: argparse.Namespace) -> int:
+def run_libero(args: argparse.Namespace, suite) -> int:
+    """LIBERO's planners into files of LIBERO's own layout."""
     from baku.suites import libero_demos
 
     cfg = libero_demos.LiberoCollectConfig(
-        tasks=args.tasks or "libero_spatial", demos=args.demos or 50, out=args.out, image_size=args.image_size or 128,
-        render=args.render or "benchmark", workers=args.workers, max_attempts=args.max_attempts,
+        tasks=_tasks(args, suite), demos=args.demos or suite.collect_demos, out=args.out,
+        image_size=args.image_size or suite.collect_image_size, render=args.render or suite.default_render,
+        workers=args.workers, max_attempts=args.max_attempts,
         expert=libero_demos.DEFAULT_EXPERT)
     summary = _guarded(lambda: libero_demos.collect_libero(cfg, progress=not args.no_progress),
                        f"under {args.out}/.collect")
@@ -122,6 +133,9 @@ def run_libero(args: argparse.Namespace) -> int:
     if summary["short"]:
         print("WARNING: not complete: " + "; ".join(summary["short"]))
     return 1 if summary["short"] else 0
+
+
+_PIPELINES = {"experts": run_experts, "libero_planners": run_libero}  # by ``Suite.collector``
 
 
 def format_summary(summary: dict) -> str:

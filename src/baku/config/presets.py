@@ -1,10 +1,14 @@
 """Named presets: the paper's hyperparameter table per suite, the baselines as the authors ran them, model sizes.
 
 ``preset("metaworld")`` returns a fresh :class:`Config`; ``baku train metaworld key=value ...`` starts there.
+A simulated suite's preset is the one it declares (``Suite.preset``), so a new suite brings its own; this module
+holds only the presets of no simulated suite (a real robot's, ``tiny``) and the baselines' overrides.
 """
 
 from __future__ import annotations
 
+import collections.abc
+import functools
 import typing
 
 from baku.config.overrides import apply_overrides
@@ -17,14 +21,8 @@ def _preset(**kw) -> Config:
     return cfg
 
 
-PRESETS: dict[str, typing.Callable[[], Config]] = {
-    # Paper appendix, table "List of hyperparameters".
-    "metaworld": lambda: _preset(preset="metaworld", suite="metaworld", demos_per_task=35, model__image_size=84,
-                                 data__chunk=10, train__steps=600_000, train__batch_size=64, data__use_proprio=False),
-    "libero": lambda: _preset(preset="libero", suite="libero", demos_per_task=50, model__image_size=128,
-                              data__chunk=10, data__goal_k=50, train__steps=600_000, train__batch_size=64),
-    "dmc": lambda: _preset(preset="dmc", suite="dmc", demos_per_task=500, data__obs="state", data__chunk=3,
-                           train__steps=2_000_000, train__batch_size=128),
+# Presets of no simulated suite; each simulated suite declares its own (``Suite.preset``, read below).
+OWN_PRESETS: dict[str, typing.Callable[[], Config]] = {
     "xarm": lambda: _preset(preset="xarm", suite="xarm", demos_per_task=15, model__image_size=128, data__chunk=20,
                             data__goal_jitter=9, train__steps=200_000, train__batch_size=64),
     # Small and fast: the synthetic toy task used by tests and the offline demo, or a first try on any data:
@@ -47,17 +45,51 @@ ARCH_OVERRIDES: dict[str, list[str]] = {
     "mtact": ["model.arch=mtact", "data.history=1", "model.hidden_dim=512", "model.n_layer=4", "model.n_head=8",
               "train.lr=1e-5"],
 }
+BASELINE_SUITES = ("xarm",)
+"""Presets of ``OWN_PRESETS`` that also get their baselines' presets (as every suite preset does)."""
 
 
-def _arch_preset(suite: str, arch: str) -> Config:
-    cfg = apply_overrides(PRESETS[suite](), ARCH_OVERRIDES[arch])
-    cfg.preset = f"{arch}-{suite}"
+def _suite_preset(name: str) -> Config:
+    from baku.suites import suite_type
+
+    own = suite_type(name).preset
+    return apply_overrides(Config(), [f"preset={name}", f"suite={name}", *(f"{k}={v}" for k, v in own.items())])
+
+
+def _arch_preset(base: str, arch: str) -> Config:
+    cfg = apply_overrides(PRESETS[base](), ARCH_OVERRIDES[arch])
+    cfg.preset = f"{arch}-{base}"
     return cfg
 
 
-for _suite in ("metaworld", "libero", "dmc", "xarm"):
-    for _arch in ("rt1", "mtact"):
-        PRESETS[f"{_arch}-{_suite}"] = lambda s=_suite, a=_arch: _arch_preset(s, a)
+class _Presets(collections.abc.Mapping):
+    """Preset name -> a function returning a fresh Config. Read from the suite registry on every access, so a
+    suite registered after import (a plugin's, a test's) has its presets too."""
+
+    def _table(self) -> dict[str, typing.Callable[[], Config]]:
+        from baku.suites import suite_names, suite_type
+
+        table: dict[str, typing.Callable[[], Config]] = {}
+        bases = [n for n in suite_names() if suite_type(n).preset is not None]
+        for name in bases:
+            table[name] = functools.partial(_suite_preset, name)
+        table.update(OWN_PRESETS)
+        for base in (*bases, *BASELINE_SUITES):
+            for arch in ("rt1", "mtact"):
+                table[f"{arch}-{base}"] = functools.partial(_arch_preset, base, arch)
+        return table
+
+    def __getitem__(self, name: str) -> typing.Callable[[], Config]:
+        return self._table()[name]
+
+    def __iter__(self):
+        return iter(self._table())
+
+    def __len__(self) -> int:
+        return len(self._table())
+
+
+PRESETS: typing.Mapping[str, typing.Callable[[], Config]] = _Presets()
 
 
 # The paper's model-size rows (4.4M / 10M / 31M / 114M) come from the trunk width, which the authors'

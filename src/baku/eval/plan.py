@@ -11,10 +11,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from baku.eval.outcome import RULES
-from baku.suites import _MODULES, run_suite
+from baku.suites import is_simulated, run_suite, suite_names
 from baku.suites.base import SuiteError
 
-SIMULATED = tuple(_MODULES)  # every suite with a simulator module (metaworld, libero)
 IMAGE_SIZES = (8, 1024)  # the square image sides an env renders
 
 
@@ -66,9 +65,9 @@ def checkpoint_suite(policy) -> tuple[str, dict]:
     """(suite name, dataset info) of a policy; SuiteError if it is not from a simulated suite."""
     info = (policy.meta.get("dataset") or {}).get("info") or {}
     suite = run_suite(policy.cfg.suite, info.get("suite", policy.cfg.suite))
-    if suite not in SIMULATED:
+    if not is_simulated(suite):
         raise SuiteError(f"checkpoint {policy.meta.get('path')} was trained on suite {suite!r}; baku eval runs "
-                         f"simulated suites: {', '.join(SIMULATED)} (use the suite's own tools for others)")
+                         f"simulated suites: {', '.join(suite_names())} (use the suite's own tools for others)")
     return suite, info
 
 

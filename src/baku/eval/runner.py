@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 
 from baku.eval.outcome import EpisodeOutcome
-from baku.eval.plan import (IMAGE_SIZES, SIMULATED, EvalConfig, checkpoint_suite, env_slots,  # noqa: F401
+from baku.eval.plan import (IMAGE_SIZES, EvalConfig, checkpoint_suite, env_slots,  # noqa: F401
                             goal_provider, plan, trained_tasks)
 from baku.eval.report import collate
 from baku.eval.shard import parse_shard, shard_pairs, weights_hash

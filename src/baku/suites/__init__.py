@@ -2,6 +2,12 @@
 
 ``get_suite("metaworld")`` / ``get_suite("libero")`` / ``get_suite("dmc")`` imports the suite module on first use, so importing
 ``baku.suites`` never needs a simulator.
+
+Adding a suite: one module that subclasses ``Suite`` / ``SuiteEnv`` (``baku.suites.base``), declares what the rest of
+baku asks of a suite (its preset, collection defaults, metric, ablation column) as class attributes and ends with
+``register(name, SuiteClass)``; a module of this package is named in ``_MODULES`` so that it loads on first use, a
+suite defined elsewhere (a plugin, a test) calls ``register`` itself. Presets, ``baku collect``, ``baku train``,
+``baku eval`` and the experiment tables read the registry and name no suite.
 """
 
 from __future__ import annotations
@@ -9,7 +15,7 @@ from __future__ import annotations
 import importlib
 
 from baku.suites.base import (DEMO_SEEDS, EVAL_SEEDS, Suite, SuiteEnv, SuiteError, TaskInfo, demo_seed,
-                              eval_seed)
+                              eval_seed, register)
 from baku.suites import base as _base
 
 _MODULES = {"metaworld": "baku.suites.metaworld", "libero": "baku.suites.libero", "dmc": "baku.suites.dmc"}
@@ -20,8 +26,30 @@ def get_suite(name: str) -> Suite:
     if name in _MODULES:
         importlib.import_module(_MODULES[name])
     elif name not in _base._SUITES:
-        raise SuiteError(f"unknown suite {name!r}; simulated suites: {', '.join(sorted(_MODULES))}")
+        raise SuiteError(f"unknown suite {name!r}; simulated suites: {', '.join(sorted(suite_names()))}")
     return _base.get_suite(name)
+
+
+def suite_type(name: str) -> type[Suite]:
+    """The class of suite ``name``, for reading what it declares without building it (building LIBERO's suite
+    imports LIBERO)."""
+    if name in _MODULES:
+        importlib.import_module(_MODULES[name])
+    factory = _base._SUITES.get(name)
+    if isinstance(factory, type):
+        return factory
+    return type(get_suite(name))
+
+
+def suite_names() -> list[str]:
+    """Every simulated suite: this package's (in ``_MODULES`` order), then those registered from elsewhere."""
+    return [*_MODULES, *(n for n in _base._SUITES if n not in _MODULES)]
+
+
+def unregister(name: str) -> None:
+    """Forget a suite registered with ``register`` (a plugin's or a test's); this package's suites stay."""
+    if name not in _MODULES:
+        _base._SUITES.pop(name, None)
 
 
 def run_suite(config_suite: str, dataset_suite: str | None) -> str | None:
@@ -36,4 +64,4 @@ def is_simulated(name: str | None) -> bool:
 
 
 __all__ = ["DEMO_SEEDS", "EVAL_SEEDS", "Suite", "SuiteEnv", "SuiteError", "TaskInfo", "demo_seed", "eval_seed",
-           "get_suite", "is_simulated", "run_suite"]
+           "get_suite", "is_simulated", "register", "run_suite", "suite_names", "suite_type", "unregister"]

@@ -132,8 +132,28 @@ class Suite(abc.ABC):
     render_settings: tuple[str, ...] = RENDER_SETTINGS
     """Render settings ``make_env(render=...)`` accepts (``baku.suites.render``)."""
     default_render: str = "fast"
-    """The render setting of a dataset that records none."""
+    """The render setting ``baku collect`` uses when given none, and so that of a dataset that records none."""
 
+    preset: dict[str, Any] | None = None
+    """``baku train NAME``'s settings for this suite (the paper's hyperparameters): config overrides by dotted key,
+    e.g. ``{"data.chunk": 10}``; the presets ``rt1-NAME`` / ``mtact-NAME`` add the baselines' own (None: no
+    preset; ``tiny`` trains on any suite's dataset). ``baku.config.presets`` reads it."""
+    paper_column: int | None = None
+    """Which column of the paper's ablation tables holds this suite's figures (``baku.ablate.Row.paper``: 0
+    LIBERO-90, 1 Meta-World, 2 DMC); None: the paper has none, and the tables show only what baku measures."""
+
+    collector: str = "experts"
+    """The ``baku collect`` pipeline: ``experts`` (``baku.suites.collect``: the env's ``expert_action`` into a
+    baku dataset) or ``libero_planners`` (``baku.suites.libero_demos``: files in LIBERO's own HDF5 layout)."""
+    collect_tasks: str | None = None
+    """``baku collect --tasks`` when none is given: a task set or list (None: every task)."""
+    collect_demos: int = 35
+    """``baku collect --demos`` when none is given: demonstrations per task."""
+    collect_image_size: int = 84
+    """``baku collect --image-size`` when none is given."""
+    collect_images: bool = True
+    """Whether ``baku collect`` renders camera images (False: state-only datasets, for suites whose policies run on
+    states; ``--no-images`` turns them off for the others)."""
     collect_tail: int = 5
     """``baku collect --tail`` when none is given: steps recorded after the expert's first success."""
     collect_after_success: str = "expert"

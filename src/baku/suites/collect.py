@@ -166,7 +166,7 @@ def _work(cfg: CollectConfig, job: dict, emit) -> None:
     suite = get_suite(cfg.suite)
     env = suite.make_env(job["task"], image_size=cfg.image_size, render=cfg.render, camera=cfg.camera,
                          images=cfg.images, **suite.start_kwargs(cfg.starts))
-    full = bool(getattr(suite, "rl_experts", False))
+    full = suite.rl_experts
     try:
         if full:  # trained RL experts (DMC): the policy of the task's expert folder
             from baku.experts.expert_files import load_expert
@@ -224,7 +224,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     probe.close()
     if cfg.after_success == "hold" and type(probe).hold_action is SuiteEnv.hold_action:
         raise SuiteError(f"--after-success hold: the {cfg.suite} suite has no hold action; use expert")
-    if getattr(suite, "rl_experts", False):  # every task's expert must exist before anything is written
+    if suite.rl_experts:  # every task's expert must exist before anything is written
         from baku.experts.expert_files import check_experts
 
         check_experts(cfg.experts or SHIPPED, cfg.tasks)
@@ -233,7 +233,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
                 "images": cfg.images}
     if cfg.starts:
         settings["starts"] = cfg.starts
-    rl = bool(getattr(suite, "rl_experts", False))
+    rl = suite.rl_experts
     tasks_info = {t: asdict(suite.task(t)) for t in cfg.tasks}
     if rl:  # which expert made each task's demos: a dataset may gather tasks collected from several sources
         from baku.experts.expert_files import locate

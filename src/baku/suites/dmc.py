@@ -175,6 +175,13 @@ class DMCSuite(Suite):
     state_dim = MAX_STATE_DIM
     rl_experts = True  # trained with ``baku experts dmc``
     padded_widths = True  # states to MAX_STATE_DIM, actions to MAX_ACTION_DIM
+    collect_tasks = "paper"
+    collect_demos = 500  # the paper's
+    collect_images = False  # DMC policies run on states
+    # Paper appendix, table "List of hyperparameters".
+    preset = {"demos_per_task": collect_demos, "data.obs": "state", "data.chunk": 3, "train.steps": 2_000_000,
+              "train.batch_size": 128}
+    paper_column = 2
 
     def task_names(self) -> list[str]:
         return list(TASKS)

@@ -191,6 +191,14 @@ class LiberoSuite(Suite):
     envs_per_process = 1
     render_settings = libero_render.RENDER_SETTINGS
     default_render = libero_render.DEFAULT
+    collector = "libero_planners"  # LIBERO's own file layout, one <task>_demo.hdf5 per task
+    collect_tasks = "libero_spatial"
+    collect_demos = 50  # as the released files
+    collect_image_size = 128  # as the released files
+    # Paper appendix, table "List of hyperparameters".
+    preset = {"demos_per_task": collect_demos, "model.image_size": 128, "data.chunk": 10, "data.goal_k": 50,
+              "train.steps": 600_000, "train.batch_size": 64}
+    paper_column = 0  # the paper's LIBERO-90 column
 
     def __init__(self):
         self._tasks = catalogue()

@@ -208,6 +208,12 @@ class MetaWorldSuite(Suite):
     # it from their tails. 25 held-still steps: docs/metaworld.md, "What the demonstrations record".
     collect_tail = 25
     collect_after_success = "hold"
+    collect_tasks = "paper"  # the 36 tasks of the paper's table
+    collect_demos = 35  # the paper's
+    # Paper appendix, table "List of hyperparameters".
+    preset = {"demos_per_task": collect_demos, "model.image_size": 84, "data.chunk": 10, "train.steps": 600_000,
+              "train.batch_size": 64, "data.use_proprio": False}
+    paper_column = 1
 
     def __init__(self):
         check_table()

@@ -332,13 +332,12 @@ def _background_eval(cfg: Config, run_dir: Path, data_suite: str):
     if t.eval_every <= 0:
         return None
     from baku.eval.background import BackgroundEval
-    from baku.eval.runner import SIMULATED
-    from baku.suites import run_suite
+    from baku.suites import is_simulated, run_suite, suite_names
 
     suite = run_suite(cfg.suite, data_suite)
-    if suite not in SIMULATED:
+    if not is_simulated(suite):
         raise ConfigError(f"train.eval_every={t.eval_every}: suite {suite!r} has no simulator here; "
-                          f"evaluation during training runs for {', '.join(SIMULATED)} (set train.eval_every=0)")
+                          f"evaluation during training runs for {', '.join(suite_names())} (set train.eval_every=0)")
     return BackgroundEval(run_dir, t.eval_every, t.eval_tasks, t.eval_episodes, horizon=t.eval_horizon,
                           success=t.eval_success)
 
