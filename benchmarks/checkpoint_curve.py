@@ -26,6 +26,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_info  # noqa: E402
 
+from baku.suites.metric import Metric  # noqa: E402
+
 RULES = ("any", "last", "return")
 SERIES = {"any": "eval_success_any", "last": "eval_success_last", "return": "eval_normalized_return"}
 
@@ -37,7 +39,7 @@ def eval_point(d: dict, source: str) -> dict:
     if not isinstance(step, int):
         raise ValueError(f"{source}: no checkpoint step ('step' or 'steps') in the evaluation JSON")
     rules = {}
-    if d.get("metric") == "normalized_return":  # DMC: the suite mean of the per-task normalized returns
+    if Metric.of(d.get("metric")).returns:  # DMC: the suite mean of the per-task normalized returns
         m = d.get("mean") or {}
         if "rate" not in m:
             raise ValueError(f"{source}: a return-scored evaluation without its 'mean'")

@@ -12,6 +12,7 @@ pytest.importorskip("dm_control")
 from baku.suites import get_suite  # noqa: E402
 from baku.suites.base import SuiteError  # noqa: E402
 from baku.suites.dmc_tasks import HORIZON, MAX_ACTION_DIM, MAX_STATE_DIM, PAPER, TASKS  # noqa: E402
+from baku.suites.metric import Metric  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +78,8 @@ def test_task_names_and_sets(suite):
     assert "walker_fly" in str(e.value) and "cartpole_swingup" in str(e.value) and "quadruped_run" in str(e.value)
     with pytest.raises(SuiteError, match="Valid tasks: .*hopper_stand"):
         suite.task("hopper_hop")
-    assert suite.metric == "return" and suite.max_horizon == HORIZON
+    assert suite.metric is Metric.NORMALIZED_RETURN and suite.metric.setting == "return"
+    assert suite.max_horizon == HORIZON
 
 
 def test_missing_dm_control_names_the_extra(monkeypatch):

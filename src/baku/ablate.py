@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from baku.config import ARCH_OVERRIDES, Config, apply_overrides, model_size_overrides, to_dict
+from baku.suites.metric import Metric
 
 PAPER_COLUMNS = ("LIBERO-90", "Meta-World", "DMC")
 """The paper's columns of ``Row.paper``; a suite says which is its own (``Suite.paper_column``)."""
@@ -140,13 +141,13 @@ def run_group(group: str, base: Config, out: Path, eval_kw: dict, log=print,
             rule = eval_kw.get("success", "any")
             res = json.loads((ev_dir / "results.json").read_text()) if finished and (
                 ev_dir / "results.json").exists() else None
-            reusable = res is not None and (res.get("metric") == "normalized_return"  # DMC: no success rule
+            reusable = res is not None and (Metric.of(res.get("metric")).returns  # DMC: no success rule
                                             or res.get("success_rule", "any") == rule)
             if not reusable:  # reuse only an evaluation under this rule
                 res = evaluate_checkpoint(run_dir, out=ev_dir, **{**eval_kw, **row.eval})
             entry.update({"success": res["mean"]["rate"], "ci95": res["mean"]["ci95"],
-                          "metric": res.get("metric", "success"), "episodes": res["mean"]["episodes"],
-                          "success_rule": None if res.get("metric") == "normalized_return" else rule,
+                          "metric": Metric.of(res.get("metric")).value, "episodes": res["mean"]["episodes"],
+                          "success_rule": None if Metric.of(res.get("metric")).returns else rule,
                           "by_rule": {k: {"rate": v["rate"], "ci95": v["ci95"]}
                                       for k, v in (res.get("by_rule") or {}).items()}})
         results["rows"].append(entry)
@@ -175,7 +176,7 @@ def _previous(prev: dict, i: int, key: str, default):
 
 def markdown(results: dict) -> str:
     evaluated = [r for r in results["rows"] if "success" in r]
-    if evaluated and all(r.get("metric") == "normalized_return" for r in evaluated):
+    if evaluated and all(Metric.of(r.get("metric")).returns for r in evaluated):
         return _return_markdown(results)
     rule = evaluated[0].get("success_rule", "any") if evaluated else "any"
     # Rule `last` ran every episode to its horizon: both rules' columns, from the same episodes.

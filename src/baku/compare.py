@@ -16,6 +16,7 @@ from pathlib import Path
 from baku.ablate import GROUPS, PAPER_COLUMNS, Row, paper_column, run_group
 from baku.config import Config, ConfigError
 from baku.models.arch import ARCHITECTURES
+from baku.suites.metric import Metric
 
 GROUP = "baselines"
 ARCH_OF_LABEL = {a.label: a.name for a in ARCHITECTURES.values()}  # the group's rows are labelled as the paper
@@ -51,7 +52,7 @@ def run_compare(base: Config, out: Path, eval_kw: dict | None, extra: dict[str, 
         if "success" in row:
             ev = json.loads((Path(f"{row['run']}-eval") / "results.json").read_text())
             m.update({"success": row["success"], "ci95": row["ci95"], "episodes": row["episodes"],
-                      "metric": ev.get("metric", "success"), "success_rule": ev.get("success_rule"),
+                      "metric": Metric.of(ev.get("metric")).value, "success_rule": ev.get("success_rule"),
                       "by_rule": {k: {"rate": v["rate"], "ci95": v["ci95"]}
                                   for k, v in (ev.get("by_rule") or {}).items()},
                       "tasks": {t: {"rate": r["rate"], "ci95": r["ci95"], "episodes": r["episodes"]}
@@ -79,7 +80,7 @@ def _rule_text(r: dict) -> tuple[str, list[str]]:
 
     ev = [m for m in r["methods"] if "success" in m]
     rules = {m.get("success_rule") for m in ev}
-    if not ev or rules == {None} or ev[0].get("metric", "success") != "success":
+    if not ev or rules == {None} or Metric.of(ev[0].get("metric")) is not Metric.SUCCESS:
         return "", []
     if len(rules) > 1:
         return " Methods were evaluated under different success rules; see each run's results.json.", []
@@ -93,7 +94,7 @@ def _rule_text(r: dict) -> tuple[str, list[str]]:
 def markdown(r: dict) -> str:
     col = r["paper_column"] or "no paper column for this suite"
     rule_text, others = _rule_text(r)
-    by_return = any(m.get("metric") == "normalized_return" for m in r["methods"])
+    by_return = any(Metric.of(m.get("metric")).returns for m in r["methods"])
     score = ("Score: normalized return (episode return / 1000), 95% Student-t intervals of the mean over episodes."
              if by_return else "95% Wilson intervals.")
     lines = [f"BAKU vs. RT-1 vs. MT-ACT on {r['suite']} (dataset `{r['dataset']}`): {r['steps']} steps, batch "

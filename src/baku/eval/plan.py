@@ -133,7 +133,7 @@ def plan(policy, cfg: EvalConfig) -> dict[str, Any]:
             "starts": starts,
             "instructions": {t: suite.task(t).instruction for t in tasks},
             # DMC has no success: its episodes are scored by return / return_scale (baku.eval.stats)
-            "metric": suite.metric, "return_scale": float(suite.return_scale)}
+            "metric": suite.metric.setting, "return_scale": float(suite.return_scale)}
 
 
 def render_setting(suite, info: dict, cfg: EvalConfig) -> str:

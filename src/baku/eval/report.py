@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from baku.suites.metric import Metric
 from baku.train.logger import read_log
 
 
@@ -63,7 +64,8 @@ def collate(head: dict, s: dict, results: dict[str, list[dict]], timing: dict) -
     from baku.eval.outcome import rule_summaries
     from baku.eval.stats import summarize, summarize_returns
 
-    by_return = s.get("metric") == "return"  # DMC: normalized return, no success rules
+    metric = Metric.of(s.get("metric"))
+    by_return = metric.returns  # DMC: normalized return, no success rules
     scale = float(s.get("return_scale") or 1.0)
     per_task = {}
     for t in s["tasks"]:
@@ -80,7 +82,7 @@ def collate(head: dict, s: dict, results: dict[str, list[dict]], timing: dict) -
     everything = [r["success"] for r in every_row]
     mean = summarize_returns([r["return"] for r in every_row], scale) if by_return else summarize(everything)
     return {
-        "metric": "normalized_return" if by_return else "success",
+        "metric": metric.value,
         "checkpoint": head.get("checkpoint"), "step": head.get("step"), "suite": s["suite"],
         "weights_sha256": head.get("weights_sha256"),
         "success_rule": s["success"],
@@ -132,7 +134,7 @@ def markdown_returns(results: dict) -> str:
 def markdown(results: dict) -> str:
     from baku.eval.outcome import RULE_TEXT
 
-    if results.get("metric") == "normalized_return":
+    if Metric.of(results.get("metric")).returns:
         return markdown_returns(results)
     m, rule = results["mean"], results["success_rule"]
     # Both rules' columns when the episodes ran to the horizon (rule `last`), else the deciding one.
@@ -199,7 +201,7 @@ def bar_chart(results: dict, path: str | os.PathLike) -> str:
                label=f"mean ({rule}) {mean['rate']:.2f} [{mean['ci95'][0]:.2f}, {mean['ci95'][1]:.2f}]")
     ax.set_xticks(x, labels, rotation=60, ha="right", fontsize=8)
     ax.set_ylim(0, 1.05)
-    ax.set_ylabel("normalized return (95% t CI)" if results.get("metric") == "normalized_return"
+    ax.set_ylabel("normalized return (95% t CI)" if Metric.of(results.get("metric")).returns
                   else "success rate (95% Wilson CI)")
     ax.set_title(f"{results['suite']}: {results['episodes_per_task']} episodes/task, step {results.get('step')}")
     ax.legend(loc="lower right", fontsize=8)

@@ -31,7 +31,7 @@ Protocol (documented in docs/evaluation.md; Meta-World specifics in docs/metawor
   other episodes share the batch (CPU kernels round differently at different batch sizes, by
   ~1e-7, enough to change a rollout now and then; sampling heads would draw other noise).
   Off, the policy is batched over a worker's envs (faster: ~3x less inference time at 10 envs).
-- **Return-scored suites** (``suite.metric == "return"``, DMC): no success flag; every episode runs
+- **Return-scored suites** (``Metric.NORMALIZED_RETURN``, DMC): no success flag; every episode runs
   its horizon, its return (the sum of ``info["reward"]``) is recorded per episode and the report
   gives the normalized return (return / ``suite.return_scale``, 1000 for DMC) per task with a 95%
   Student-t interval, and the suite mean (``baku.eval.stats.summarize_returns``).
@@ -62,6 +62,7 @@ from baku.eval.plan import (IMAGE_SIZES, EvalConfig, checkpoint_suite, env_slots
 from baku.eval.report import collate
 from baku.eval.shard import parse_shard, shard_pairs, weights_hash
 from baku.suites.base import SuiteError, eval_seed
+from baku.suites.metric import Metric
 
 
 def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
@@ -73,6 +74,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     from baku.eval.workers import LocalWorker, ProcessWorker, WorkerError
 
     p = plan(policy, cfg)
+    by_return = Metric.of(p["metric"]).returns
     shard = parse_shard(cfg.shard)
     exact = cfg.exact if cfg.exact is not None else (shard is not None or
                                                      p["suite_obj"].envs_per_process == 1)
@@ -96,7 +98,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     groups = [list(range(n_slots))] if n_workers <= 1 else [list(range(n_slots))[i::n_workers]
                                                              for i in range(n_workers)]
     videos = VideoWriter(Path(cfg.out) / "videos", fps=min(30.0, policy.spec.fps or 30.0),
-                         score=p["metric"] == "return") if cfg.out and cfg.videos > 0 else None
+                         score=by_return) if cfg.out and cfg.videos > 0 else None
     workers: list = []
     results: dict[str, list[dict]] = {t: [] for t in p["tasks"]}
     queue = list(reversed(jobs))
@@ -134,7 +136,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                 return
             shown[0] = now
             done = sum(len(v) for v in results.values())
-            key, scale = ("return", p["return_scale"]) if p["metric"] == "return" else ("success", 1.0)
+            key, scale = ("return", p["return_scale"]) if by_return else ("success", 1.0)
             wins = sum(r[key] for v in results.values() for r in v) / scale
             bar.set_postfix(**{"success" if key == "success" else "norm_return": f"{wins / done:.2f}" if done else "-"},
                             steps_s=f"{env_steps / (now - t0):.0f}")

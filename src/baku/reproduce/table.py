@@ -14,6 +14,7 @@ from pathlib import Path
 
 from baku.reproduce import LABELS
 from baku.reproduce.recipes import SCORE, Recipe, Report, paper_figures
+from baku.suites import suite_type
 
 TABLE = "table.md"
 
@@ -50,7 +51,8 @@ def markdown(rec: Recipe) -> str:
         common = set.intersection(*rules) if rules else set()
         if common:
             extra[label] = sorted(common)
-    score = SCORE[rec.suite] + (" (return / 1000)" if rec.suite == "dmc" else "")
+    suite = suite_type(rec.suite)
+    score = SCORE[rec.suite] + (f" (return / {suite.return_scale:g})" if suite.metric.returns else "")
     head = ["method"]
     for label in labels:
         head.append(label)

@@ -29,6 +29,7 @@ import numpy as np
 
 from baku.errors import BakuError
 
+from baku.suites.metric import Metric
 from baku.suites.render import RENDER_SETTINGS
 
 # Demonstration seeds are [0, 1e6); evaluation seeds start at 1e9. Disjoint by construction.
@@ -118,11 +119,11 @@ class Suite(abc.ABC):
     """At most this many live envs in one process (None: no limit). robosuite (LIBERO) keeps one
     render context per process; a second one in the same process failed on our machines."""
 
-    metric: str = "success"
-    """How evaluation scores an episode: ``success`` (the per-step flag, ``baku.eval.outcome``) or ``return``
-    (the sum of ``info["reward"]`` over the full horizon, reported divided by ``return_scale``)."""
+    metric: Metric = Metric.SUCCESS
+    """How evaluation scores an episode (``baku.suites.metric``): its success flag (``baku.eval.outcome``) or its
+    return over the full horizon divided by ``return_scale``."""
     return_scale: float = 1.0
-    """The return that counts as 1 (DMC: 1000), for ``metric = "return"``."""
+    """The return that counts as 1 (DMC: 1000), for ``Metric.NORMALIZED_RETURN``."""
     rl_experts: bool = False
     """Demonstrations come from trained RL experts (``baku experts``) run for the full horizon, not from
     scripted experts stopped after their first success."""

@@ -10,7 +10,7 @@ Environment choices and why:
   episode is dm_control's 1000 env steps, i.e. ``horizon = 500`` policy steps, and the episode
   return (sum of per-step rewards, each in [0, 1]) is at most 1000.
 - **Score.** DMC has no success: ``step`` returns ``success=False`` and ``info["reward"]``; the
-  suite's ``metric = "return"`` makes the evaluator report the normalized return (return / 1000)
+  suite's ``metric = Metric.NORMALIZED_RETURN`` makes the evaluator report the normalized return (return / 1000)
   per task with a 95% t-interval and the suite mean (``baku.eval.stats.summarize_returns``).
 - **Observation.** ``state`` = every key of dm_control's observation dict in its order, raveled
   (float32, the true width per task) and zero-padded to ``MAX_STATE_DIM`` (78); ``proprio`` is
@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from baku.suites.base import Suite, SuiteEnv, SuiteError, TaskInfo, register
+from baku.suites.metric import Metric
 from baku.suites.dmc_tasks import (ACTION_REPEAT, HORIZON, MAX_ACTION_DIM, MAX_STATE_DIM, TASK_SETS, TASKS,
                                    canonical, instruction)
 
@@ -169,7 +170,7 @@ class DMCSuite(Suite):
     fps = 50.0  # nominal: control timesteps differ per domain (10-25 ms) x action repeat 2
     max_horizon = HORIZON
     default_episodes = 10
-    metric = "return"
+    metric = Metric.NORMALIZED_RETURN
     """The evaluator scores episodes by normalized return (return / ``return_scale``), not success."""
     return_scale = 1000.0
     state_dim = MAX_STATE_DIM
