@@ -83,8 +83,8 @@ def test_tasks_sharing_an_instruction_are_both_evaluated(libero_checkpoint):
 
     ckpt, tasks = libero_checkpoint
     p = plan(Policy.from_checkpoint(ckpt), EvalConfig())
-    assert sorted(p["tasks"]) == sorted(tasks)
-    assert p["horizons"][tasks[0]] == 520 and p["horizons"][tasks[1]] == 400
+    assert sorted(p.tasks) == sorted(tasks)
+    assert p.horizons[tasks[0]] == 520 and p.horizons[tasks[1]] == 400
 
 
 def test_default_episodes_is_the_standard_protocol(libero_checkpoint):

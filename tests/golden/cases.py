@@ -275,9 +275,9 @@ def eval_plans() -> dict:
             model=SimpleNamespace(cameras=cams))
         for label, cfg in (("default", EvalConfig()), ("set", EvalConfig(tasks=tasks[:1], episodes=3, horizon=20,
                                                                           success="last", workers=2, envs=2))):
-            p = dict(plan(policy, cfg))
-            suite_obj = p.pop("suite_obj")
-            p["slots"] = list(env_slots(suite_obj, cfg, len(p["tasks"]) * p["episodes"]))
+            planned = plan(policy, cfg)
+            p = planned.record()
+            p["slots"] = list(env_slots(planned.suite_def, cfg, len(planned.tasks) * planned.episodes))
             out[f"{name}/{label}"] = json.loads(json.dumps(p, default=str))
     return out
 

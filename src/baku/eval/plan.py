@@ -12,7 +12,8 @@ from typing import Any
 
 from baku.eval.outcome import RULES
 from baku.suites import is_simulated, run_suite, suite_names
-from baku.suites.base import SuiteError
+from baku.suites.base import Suite, SuiteError
+from baku.suites.metric import Metric
 
 IMAGE_SIZES = (8, 1024)  # the square image sides an env renders
 
@@ -99,7 +100,38 @@ def trained_tasks(policy, suite, info: dict, explicit: bool) -> list[str]:
     return trained
 
 
-def plan(policy, cfg: EvalConfig) -> dict[str, Any]:
+@dataclass(frozen=True)
+class EvalPlan:
+    """What an evaluation runs, resolved from the checkpoint and its ``EvalConfig`` before any env starts."""
+
+    suite: str
+    """The suite's registered name (what results record and worker processes look up)."""
+    suite_def: Suite
+    """The suite itself: its env limits (``envs_per_process``) and the rest of its contract."""
+    tasks: list[str]
+    horizons: dict[str, int]
+    """Episode length per task: the task's own, or ``EvalConfig.horizon`` for every task."""
+    episodes: int
+    """Episodes per task."""
+    render: str
+    image_size: int
+    camera: str | None
+    """The camera every task renders (the dataset's ``--camera`` override; None: each task's own)."""
+    starts: str | None
+    instructions: dict[str, str]
+    metric: Metric
+    return_scale: float
+    """The return that counts as 1 (``Metric.NORMALIZED_RETURN``; DMC: 1000)."""
+
+    def record(self) -> dict[str, Any]:
+        """The plan as plain values, in the order evaluations have always listed them (the suite by name, the
+        metric in its settings spelling, ``Metric.setting``)."""
+        return {"suite": self.suite, "tasks": self.tasks, "horizons": self.horizons, "episodes": self.episodes,
+                "render": self.render, "image_size": self.image_size, "camera": self.camera, "starts": self.starts,
+                "instructions": self.instructions, "metric": self.metric.setting, "return_scale": self.return_scale}
+
+
+def plan(policy, cfg: EvalConfig) -> EvalPlan:
     """Resolve suite, tasks, episodes, horizons and render settings from the checkpoint and ``cfg``."""
     from baku.suites import get_suite
 
@@ -128,12 +160,12 @@ def plan(policy, cfg: EvalConfig) -> dict[str, Any]:
         _check_cameras(policy, suite, suite_name, tasks, cams, image_size)
     horizons = {t: cfg.horizon or suite.task(t).horizon for t in tasks}
     starts = suite.start_protocol(cfg.starts or info.get("starts"))  # SuiteError before any env starts
-    return {"suite": suite_name, "suite_obj": suite, "tasks": tasks, "horizons": horizons, "episodes": episodes,
-            "render": render_setting(suite, info, cfg), "image_size": image_size, "camera": info.get("camera_override"),
-            "starts": starts,
-            "instructions": {t: suite.task(t).instruction for t in tasks},
-            # DMC has no success: its episodes are scored by return / return_scale (baku.eval.stats)
-            "metric": suite.metric.setting, "return_scale": float(suite.return_scale)}
+    return EvalPlan(suite=suite_name, suite_def=suite, tasks=tasks, horizons=horizons, episodes=episodes,
+                    render=render_setting(suite, info, cfg), image_size=image_size,
+                    camera=info.get("camera_override"), starts=starts,
+                    instructions={t: suite.task(t).instruction for t in tasks},
+                    # DMC has no success: its episodes are scored by return / return_scale (baku.eval.stats)
+                    metric=suite.metric, return_scale=float(suite.return_scale))
 
 
 def render_setting(suite, info: dict, cfg: EvalConfig) -> str:

@@ -62,7 +62,6 @@ from baku.eval.plan import (IMAGE_SIZES, EvalConfig, checkpoint_suite, env_slots
 from baku.eval.report import collate
 from baku.eval.shard import parse_shard, shard_pairs, weights_hash
 from baku.suites.base import SuiteError, eval_seed
-from baku.suites.metric import Metric
 
 
 def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
@@ -74,37 +73,37 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
     from baku.eval.workers import LocalWorker, ProcessWorker, WorkerError
 
     p = plan(policy, cfg)
-    by_return = Metric.of(p["metric"]).returns
+    by_return = p.metric.returns
     shard = parse_shard(cfg.shard)
     exact = cfg.exact if cfg.exact is not None else (shard is not None or
-                                                     p["suite_obj"].envs_per_process == 1)
+                                                     p.suite_def.envs_per_process == 1)
     if shard is not None and not exact:
         raise SuiteError("sharded evaluation uses exact (per-env) inference, so that the merged numbers equal an "
                          "unsharded run's; drop --no-exact")
-    goals = goal_provider(policy, cfg, p["tasks"])
-    pairs = shard_pairs(p["tasks"], p["episodes"], shard)
+    goals = goal_provider(policy, cfg, p.tasks)
+    pairs = shard_pairs(p.tasks, p.episodes, shard)
     if not pairs:
-        raise SuiteError(f"shard {shard[0]}/{shard[1]} holds no episode: only {p['episodes'] * len(p['tasks'])} "
+        raise SuiteError(f"shard {shard[0]}/{shard[1]} holds no episode: only {p.episodes * len(p.tasks)} "
                          "(task, episode) pairs; use fewer shards")
     jobs = [(t, k, eval_seed(cfg.seed_offset + k)) for t, k in pairs]
-    n_slots, n_workers = env_slots(p["suite_obj"], cfg, len(jobs))
+    n_slots, n_workers = env_slots(p.suite_def, cfg, len(jobs))
     torch.set_num_threads(cfg.threads or (1 if n_workers else max(1, os.cpu_count() or 1)))
     if cfg.ensemble:
         policy.mode = cfg.ensemble
     policy.reset(num_envs=n_slots)
     # State policies need no images: only their recorded episodes render, for the video.
     images = bool(policy.model.cameras)
-    args = (p["suite"], p["image_size"], p["render"], p["camera"], images, cfg.video_size, p["starts"])
+    args = (p.suite, p.image_size, p.render, p.camera, images, cfg.video_size, p.starts)
     groups = [list(range(n_slots))] if n_workers <= 1 else [list(range(n_slots))[i::n_workers]
                                                              for i in range(n_workers)]
     videos = VideoWriter(Path(cfg.out) / "videos", fps=min(30.0, policy.spec.fps or 30.0),
                          score=by_return) if cfg.out and cfg.videos > 0 else None
     workers: list = []
-    results: dict[str, list[dict]] = {t: [] for t in p["tasks"]}
+    results: dict[str, list[dict]] = {t: [] for t in p.tasks}
     queue = list(reversed(jobs))
     slot_job: dict[int, dict] = {}
     t_start, env_steps = time.perf_counter(), 0
-    desc = f"eval {p['suite']}" + (f" shard {shard[0]}/{shard[1]}" if shard else "")
+    desc = f"eval {p.suite}" + (f" shard {shard[0]}/{shard[1]}" if shard else "")
     # tqdm's own fields give elapsed<ETA and episodes/s; the postfix adds success so far and env steps/s.
     bar = tqdm(total=len(jobs), desc=desc, unit="ep", disable=not cfg.progress, dynamic_ncols=True)
     try:
@@ -120,7 +119,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                 return None
             task, k, seed = queue.pop()
             slot_job[slot] = {"task": task, "k": k, "seed": seed, "t": 0, "return": 0.0,
-                              "outcome": EpisodeOutcome(cfg.success, p["horizons"][task]),
+                              "outcome": EpisodeOutcome(cfg.success, p.horizons[task]),
                               "video": videos is not None and k < cfg.videos, "frames": []}
             if goals is not None:  # the episode's demonstration, drawn from its evaluation seed
                 slot_job[slot]["goal_episode"] = goals.reset(slot, task, seed=seed)
@@ -136,7 +135,7 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
                 return
             shown[0] = now
             done = sum(len(v) for v in results.values())
-            key, scale = ("return", p["return_scale"]) if by_return else ("success", 1.0)
+            key, scale = ("return", p.return_scale) if by_return else ("success", 1.0)
             wins = sum(r[key] for v in results.values() for r in v) / scale
             bar.set_postfix(**{"success" if key == "success" else "norm_return": f"{wins / done:.2f}" if done else "-"},
                             steps_s=f"{env_steps / (now - t0):.0f}")
@@ -208,12 +207,12 @@ def evaluate_policy(policy, cfg: EvalConfig) -> dict[str, Any]:
               "threads": torch.get_num_threads(), "runtime": getattr(policy, "runtime", "torch")}
     goal = None if goals is None else {"prompt": policy.cfg.model.prompt,
                                        "goal_k": goals.k if goals.mode == "intermediate_goal" else None}
-    settings = {"suite": p["suite"], "tasks": p["tasks"], "episodes": p["episodes"], "seed_offset": cfg.seed_offset,
-                "horizons": p["horizons"], "success": cfg.success, "ensemble": policy.mode, "render": p["render"],
-                "image_size": p["image_size"], "camera": p["camera"], "starts": p["starts"], "goal": goal,
-                "inference": "exact" if exact else "batched", "instructions": p["instructions"],
-                "metric": p["metric"], "return_scale": p["return_scale"]}
-    head = {"checkpoint": policy.meta.get("path"), "step": policy.meta.get("step"), "suite": p["suite"],
+    settings = {"suite": p.suite, "tasks": p.tasks, "episodes": p.episodes, "seed_offset": cfg.seed_offset,
+                "horizons": p.horizons, "success": cfg.success, "ensemble": policy.mode, "render": p.render,
+                "image_size": p.image_size, "camera": p.camera, "starts": p.starts, "goal": goal,
+                "inference": "exact" if exact else "batched", "instructions": p.instructions,
+                "metric": p.metric.setting, "return_scale": p.return_scale}
+    head = {"checkpoint": policy.meta.get("path"), "step": policy.meta.get("step"), "suite": p.suite,
             "weights_sha256": weights_hash(policy.meta.get("path")), "ensemble": policy.mode}
     out = collate(head, settings, results, timing)
     if goals is not None:
