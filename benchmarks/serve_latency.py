@@ -1,7 +1,7 @@
 """Round-trip latency of ``baku serve`` on this machine: 1, 4 and 16 concurrent robots, each at a robot's pace.
 
     .venv/bin/python benchmarks/serve_latency.py --pace-hz 10          # full run, ~10 min
-    python benchmarks/serve_latency.py --pace-hz 0 --clients 1         # back to back, for the comparison
+    python benchmarks/serve_latency.py --pace-hz 10,0 --clients 1,4    # paced and back to back, in turn
     python benchmarks/serve_latency.py --quick              # 15 requests per robot, no p99
     python benchmarks/serve_latency.py --threads 2 --precision bf16 --out benchmarks/results/serve_latency.json
     .venv/bin/python benchmarks/serve_latency.py --runtimes torch,onnx --images raw \
@@ -9,7 +9,8 @@
 
 ``--pace-hz`` (alias ``--hz``): each robot sends a request on a fixed grid at that rate (``pacing.Pacer``: an
 overrun skips the slots it missed and counts them, as ``FixedRateLoop`` does on a robot), so the server idles
-between a robot's requests as it does in deployment; 0 sends them back to back.
+between a robot's requests as it does in deployment; 0 sends them back to back. Several rates are measured in
+turn at each setting, on the same server, so a change of the machine's load hits both.
 ``--runtimes``: the server's ``--runtime`` (torch, onnx; several = one server each, run one after the
 other per model, so both appear in one JSON). ``--solo-threads 0,1``: with onnx, one server per value
 (``baku serve --solo-threads``; ``auto`` = its default, off), all started together and measured in turn at each
@@ -118,6 +119,19 @@ def one_setting(url: str, meta: dict, clients: int, jpeg: bool, requests: int, h
             "overruns": int(sum(r["overruns"] for r in results))}
 
 
+def print_row(r: dict, tag: str, inline: str) -> None:
+    p99 = "—" if r["rtt_p99_ms"] is None else f"{r['rtt_p99_ms']:.1f}"
+    cp99 = "—" if r["call_p99_ms"] is None else f"{r['call_p99_ms']:.1f}"
+    tag += "" if inline == "on" else "/hand"
+    pace = f"{r['pace_hz']:g} Hz" if r["pace_hz"] else "b2b"
+    print(f"{r['model']:9s} {tag:10s} {pace:6s} {r['clients']:3d} clients {r['images']:4s} "
+          f"{r['request_bytes'] / 1024:7.1f} KiB  n {r['n']:5d}  rtt p50 "
+          f"{r['rtt_p50_ms']:6.1f} p95 {r['rtt_p95_ms']:6.1f} p99 {p99:>6s} ms | with "
+          f"encoding p50 {r['call_p50_ms']:6.1f} p99 {cp99:>6s}  (infer p50 "
+          f"{r['infer_p50_ms']:6.1f} p95 {r['infer_p95_ms']:6.1f}, queue "
+          f"{r['queue_p50_ms']:6.1f}) missed {r['missed_deadlines']}", flush=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default="metaworld,xarm")
@@ -130,8 +144,9 @@ def main() -> int:
                     help="torch threads of the server (1: on a shared machine more threads spin and contend)")
     ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="server inference precision")
     ap.add_argument("--max-batch", type=int, default=32, help="server micro-batching (1 = off)")
-    ap.add_argument("--pace-hz", "--hz", dest="hz", type=float, default=10.0,
-                    help="each robot's request rate on a fixed grid (default 10, the paper's; 0 = back to back)")
+    ap.add_argument("--pace-hz", "--hz", dest="hz", default="10",
+                    help="each robot's request rate on a fixed grid (default 10, the paper's; 0 = back to back); "
+                         "several (10,0) are measured in turn at each setting, on the same server")
     ap.add_argument("--runtimes", default="auto",
                     help="server --runtime values to run in turn (auto, torch, onnx; default auto, baku serve's)")
     ap.add_argument("--images", default="raw,jpeg", help="frame encodings to run (raw, jpeg)")
@@ -149,10 +164,11 @@ def main() -> int:
     def per_robot(n: int) -> int:
         return 15 if args.quick else args.requests or math.ceil(args.samples / n)
 
+    paces = [float(x) for x in args.hz.split(",")]
     before = load_info()
     info = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": machine_info(),
             "server_threads": args.threads, "precision": args.precision, "max_batch": args.max_batch,
-            "pace_hz": args.hz, "runtimes": args.runtimes.split(","), "solo_threads": args.solo_threads.split(","),
+            "pace_hz": paces, "runtimes": args.runtimes.split(","), "solo_threads": args.solo_threads.split(","),
             "inline": args.inline.split(","), "requests_per_robot": {n: per_robot(int(n)) for n in args.clients.split(",")},
             "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
     print(f"# {info['command']}\n# {info['machine']['cpu']}, {info['machine']['cores']} cores, torch "
@@ -178,19 +194,12 @@ def main() -> int:
                     meta = PolicyClient(servers[variants[0]].url).metadata
                     for n in (int(x) for x in args.clients.split(",")):
                         for jpeg in (enc == "jpeg" for enc in args.images.split(",")):
-                            for (solo, inl), srv in servers.items():
-                                r = {"model": name, "runtime": rt, "served_runtime": meta.get("runtime"), "solo_threads": solo, "inline": inl,
-                                     **one_setting(srv.url, meta, n, jpeg, per_robot(n), args.hz)}
+                            for hz, ((solo, inl), srv) in ((hz, v) for hz in paces for v in servers.items()):
+                                r = {"model": name, "runtime": rt, "served_runtime": meta.get("runtime"),
+                                     "solo_threads": solo, "inline": inl, "pace_hz": hz,
+                                     **one_setting(srv.url, meta, n, jpeg, per_robot(n), hz)}
                                 rows.append(r)
-                                p99 = "—" if r["rtt_p99_ms"] is None else f"{r['rtt_p99_ms']:.1f}"
-                                cp99 = "—" if r["call_p99_ms"] is None else f"{r['call_p99_ms']:.1f}"
-                                tag = (f"{rt}/{solo}" if rt != "torch" else rt) + ("" if inl == "on" else "/hand")
-                                print(f"{name:9s} {tag:10s} {n:3d} clients {r['images']:4s} "
-                                      f"{r['request_bytes'] / 1024:7.1f} KiB  n {r['n']:5d}  rtt p50 "
-                                      f"{r['rtt_p50_ms']:6.1f} p95 {r['rtt_p95_ms']:6.1f} p99 {p99:>6s} ms | with "
-                                      f"encoding p50 {r['call_p50_ms']:6.1f} p99 {cp99:>6s}  (infer p50 "
-                                      f"{r['infer_p50_ms']:6.1f} p95 {r['infer_p95_ms']:6.1f}, queue "
-                                      f"{r['queue_p50_ms']:6.1f}) missed {r['missed_deadlines']}", flush=True)
+                                print_row(r, f"{rt}/{solo}" if rt != "torch" else rt, inl)
     info["load"] = quiet_label(before, load_info(), own_threads=args.threads + 1)  # server + this client process
     print(f"# {info['load']['label']}")
     out = Path(args.out)
