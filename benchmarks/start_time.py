@@ -3,9 +3,11 @@ starts after it (the cached export, checked by hash and parity), and the PyTorch
 
     .venv/bin/python benchmarks/start_time.py --size metaworld --starts 5
 
-A random-weight checkpoint of the size (``runtime_latency.SIZES``) is written into a temporary folder; each
-start is one ``Policy.from_checkpoint`` call in this process, timed wall-clock from the call to its return (the export's parity check and the session's first run included). Writes
-benchmarks/results/start_time.json with the machine and the load.
+A random-weight checkpoint of the size (``runtime_latency.SIZES``) is written into a temporary folder. The
+first start is a ``Policy.from_checkpoint`` call in this process; each later one runs in a new process, as a
+``baku serve`` start does, timed from the call to its return (the export's parity check and the session's
+first run included; baku's own import timed apart). Writes benchmarks/results/start_time.json with the
+machine and the load.
 """
 
 from __future__ import annotations
@@ -28,6 +30,27 @@ def timed(fn) -> tuple[float, object]:
     return time.perf_counter() - t, out
 
 
+CHILD = """
+import json, sys, time
+t0 = time.perf_counter()
+from baku.policy import Policy
+t1 = time.perf_counter()
+p = Policy.from_checkpoint(sys.argv[1], runtime=sys.argv[2], log=lambda s: None)
+t2 = time.perf_counter()
+print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "runtime": p.runtime,
+                  "onnx_imported": "onnx" in sys.modules}))
+"""
+
+
+def fresh_start(ck, runtime: str) -> dict:
+    """One start in a new process, as ``baku serve`` makes it: baku's import and the policy's load, timed apart."""
+    import json
+    import subprocess
+
+    out = subprocess.run([sys.executable, "-c", CHILD, str(ck), runtime], capture_output=True, text=True, check=True)
+    return {k: round(v, 3) if isinstance(v, float) else v for k, v in json.loads(out.stdout.splitlines()[-1]).items()}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="metaworld", choices=sorted(SIZES))
@@ -47,17 +70,18 @@ def main() -> int:
         assert pol.runtime == "onnx", pol.runtime_note
         folder = pol.backend.folder
         mib = sum(f.stat().st_size for f in folder.iterdir()) / 2**20
-        cached = [timed(lambda: Policy.from_checkpoint(ck, runtime="auto", log=quiet))[0] for _ in range(args.starts)]
-        torch_s = [timed(lambda: Policy.from_checkpoint(ck, runtime="torch"))[0] for _ in range(args.starts)]
+        cached = [fresh_start(ck, "auto") for _ in range(args.starts)]
+        torch_s = [fresh_start(ck, "torch") for _ in range(args.starts)]
     after = load_info()
     record = {"command": shlex.join([".venv/bin/python", "benchmarks/start_time.py", *sys.argv[1:]]),
               "machine": machine_info(), "size": args.size, "export_mib": round(mib, 1),
-              "first_start_s": round(first, 3), "cached_start_s": [round(x, 3) for x in cached],
-              "torch_start_s": [round(x, 3) for x in torch_s],
+              "first_start_s": round(first, 3), "cached_starts": cached, "torch_starts": torch_s,
               "load": quiet_label(before, after, own_threads=1),
               "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
-    print(f"{args.size}: first start (export, {mib:.1f} MiB) {first:.2f} s; cached starts "
-          f"{min(cached):.3f}-{max(cached):.3f} s; torch starts {min(torch_s):.3f}-{max(torch_s):.3f} s")
+    span = lambda rows: f"{min(r['load_s'] for r in rows):.3f}-{max(r['load_s'] for r in rows):.3f} s"  # noqa: E731
+    print(f"{args.size}: first start (export, {mib:.1f} MiB) {first:.2f} s; later starts, each in a new process: "
+          f"cached export {span(cached)} ({cached[0]['runtime']}), torch {span(torch_s)}; importing baku.policy "
+          f"{min(r['import_s'] for r in cached):.2f} s more")
     print(f"# {record['machine']['cpu']}: {record['load']['label']}")
     write_result(Path(args.out), record, indent=1)
     return 0

@@ -46,23 +46,27 @@ def default_runtime() -> str:
     return rt
 
 
-def missing_package() -> str | None:
-    """The first package of the onnx extra that does not import here (None: all do)."""
-    for mod in ("onnxruntime", "onnx", "onnxscript"):
+def missing_package(mods=("onnxruntime", "onnx", "onnxscript")) -> str | None:
+    """The first of ``mods`` (default: the onnx extra) that is not installed here (None: all are). Found, not
+    imported: onnx and onnxscript take ~1 s to import and only an export needs them, not a cached one."""
+    import importlib.util
+
+    for mod in mods:
         try:
-            __import__(mod)
-        except ImportError:
+            if sys.modules.get(mod, False) is None or importlib.util.find_spec(mod) is None:
+                return mod  # (a None entry in sys.modules is how an import is blocked)
+        except (ImportError, ValueError):
             return mod
     return None
 
 
-def check_runtime(runtime: str | None) -> str:
-    """The runtime to use (None: ``default_runtime()``); ``onnx`` without its packages raises
+def check_runtime(runtime: str | None, mods=("onnxruntime", "onnx", "onnxscript")) -> str:
+    """The runtime to use (None: ``default_runtime()``); ``onnx`` without its packages (``mods``) raises
     RuntimeUnavailable naming the install command."""
     runtime = runtime or default_runtime()
     if runtime not in RUNTIMES:
         raise ValueError(f"runtime {runtime!r}: choose one of {list(RUNTIMES)}")
-    mod = missing_package() if runtime == "onnx" else None
+    mod = missing_package(mods) if runtime == "onnx" else None
     if mod is not None:
         from baku.install import install_hint
 
@@ -130,7 +134,7 @@ class OnnxBackend:
 
     def __init__(self, folder, threads: int = 0, spin: bool = True, session_config: dict | None = None,
                  solo_threads: int = 0):
-        check_runtime("onnx")
+        check_runtime("onnx", mods=("onnxruntime",))  # running an export needs no exporter
         session_config = {**SESSION_DEFAULTS, **(session_config or {})}
         self.net = ExportedNetwork(folder, threads=threads, spin=spin, session_config=session_config)
         self.solo = None
