@@ -11,7 +11,7 @@ import pytest
 pytest.importorskip("dm_control")
 
 from baku.data.store import DatasetError, DatasetWriter, Episode, EpisodeStore  # noqa: E402
-from baku.suites.base import DEMO_SEEDS, EVAL_SEEDS  # noqa: E402
+from baku.suites.base import DEMO_SEEDS, EVAL_SEEDS, SuiteError  # noqa: E402
 from baku.suites.collect import CollectConfig, collect  # noqa: E402
 
 TASKS = "cartpole_balance,reacher_easy"  # state widths 5 / 6, action widths 1 / 2
@@ -124,6 +124,38 @@ def test_a_second_collection_adds_tasks_from_another_expert_source(tmp_path, exp
     assert made_by["reacher_easy"]["source"] == str(other)
     recorded = json.loads((experts / "reacher_easy" / "expert.json").read_text())["sha256"]
     assert made_by["reacher_easy"]["sha256"] == recorded != made_by["cartpole_balance"]["sha256"]
+
+
+def test_action_noise_executes_a_perturbed_action_and_records_the_experts(tmp_path, experts):
+    """--action-noise: the stored action is the expert's for the stored state, the env ran a perturbed one
+    (the next stored state is where that one led), the same seed gives the same episode, and a dataset
+    collected without noise refuses a noisy continuation."""
+    from baku.experts.expert_files import load_expert
+    from baku.suites import get_suite
+
+    out = tmp_path / "noisy"
+    collect(CollectConfig(suite="dmc", tasks="reacher_easy", demos=1, out=str(out), images=False,
+                          experts=str(experts), action_noise=0.5), progress=False)
+    ds = EpisodeStore(out)
+    ep = ds.episode(0)
+    expert = load_expert(experts, "reacher_easy")
+    np.testing.assert_allclose(ep.actions[:40, :2], np.stack([expert(s[:6]) for s in ep.state[:40]]), atol=1e-6)
+    assert ds.info["action_noise"] == 0.5
+    env = get_suite("dmc").make_env("reacher_easy")
+    env.reset(ds.episodes[0]["meta"]["seed"])
+    clean_next = env.step(ep.actions[0])[0]["state"]  # the recorded action executed as it is
+    env.close()
+    assert not np.allclose(clean_next, ep.state[1])  # the stored trajectory followed the perturbed action
+    again = tmp_path / "again"
+    collect(CollectConfig(suite="dmc", tasks="reacher_easy", demos=1, out=str(again), images=False,
+                          experts=str(experts), action_noise=0.5), progress=False)
+    np.testing.assert_array_equal(EpisodeStore(again).episode(0).state, ep.state)
+    clean = tmp_path / "clean"
+    collect(CollectConfig(suite="dmc", tasks="reacher_easy", demos=1, out=str(clean), images=False,
+                          experts=str(experts)), progress=False)
+    with pytest.raises(SuiteError, match="action_noise: 0.0 there, 0.5 now"):
+        collect(CollectConfig(suite="dmc", tasks="reacher_easy", demos=2, out=str(clean), images=False,
+                              experts=str(experts), action_noise=0.5), progress=False)
 
 @pytest.fixture(scope="module")
 def run(dataset, tmp_path_factory):

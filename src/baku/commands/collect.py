@@ -28,6 +28,10 @@ def add_parser(sub) -> None:
     p.add_argument("--max-attempts", type=int, default=0,
                    help="attempts per task before giving up on it (default: 0 = Meta-World/DMC 3 x demos + 10, "
                         "LIBERO 2 x demos + 10)")
+    p.add_argument("--action-noise", type=float, default=0.0,
+                   help="std of Gaussian noise added to the actions the env executes while the expert's own action "
+                        "is recorded (DART): demonstrations of how the expert recovers from small deviations; "
+                        "recorded in the dataset (default: 0.0, the expert's actions as they are)")
     p.add_argument("--experts", default="shipped",
                    help="dmc: 'shipped' (the experts that come with baku, see docs/dmc.md) or the folder of "
                         "`baku experts dmc --out`")
@@ -87,7 +91,8 @@ def run_experts(args: argparse.Namespace, suite) -> int:
                         render=render, max_attempts=args.max_attempts,
                         camera=args.camera, tail=args.tail, after_success=args.after_success,
                         images=suite.collect_images and not args.no_images,
-                        experts=args.experts if suite.rl_experts else "", starts=args.starts)
+                        experts=args.experts if suite.rl_experts else "", starts=args.starts,
+                        action_noise=args.action_noise)
     summary = _guarded(lambda: collect(cfg, progress=not args.no_progress), f"in {args.out}.partial")
     if summary is None:
         return 130

@@ -36,7 +36,8 @@ from baku.experts.expert_files import SHIPPED
 from baku.suites import get_suite
 from baku.suites.base import SuiteEnv, SuiteError, demo_seed
 
-SETTINGS_KEYS = ("suite", "render", "image_size", "camera_override", "tail", "after_success", "images", "starts")
+SETTINGS_KEYS = ("suite", "render", "image_size", "camera_override", "tail", "after_success", "images", "starts",
+                 "action_noise")
 AFTER_SUCCESS = ("expert", "hold")
 # What a dataset written before a setting was recorded was collected with (the defaults of that time).
 UNRECORDED = {"tail": 5, "after_success": "expert"}
@@ -71,19 +72,32 @@ class CollectConfig:
     experts: str = ""
     """RL experts for suites without scripted ones (DMC): ``"shipped"`` (baku's own, in the package; also
     when empty) or the folder of ``baku experts dmc --out``."""
+    action_noise: float = 0.0
+    """Std of Gaussian noise added to the action the env executes (over the task's true action width, clipped
+    to [-1, 1]); the recorded action stays the expert's own for the state it saw. The demonstrations then
+    visit states a little off the expert's path, labelled with how the expert recovers from them (DART,
+    Laskey et al. 2017). 0 = the expert's actions executed as they are."""
 
 
-def expert_steps(env, seed: int, horizon: int, hold: bool = False):
+def expert_steps(env, seed: int, horizon: int, hold: bool = False, noise: float = 0.0):
     """The expert's rollout from ``seed``: yields (t, obs, action float32[A], success, info) per step, ``obs``
     being the observation the action was chosen on. Stop iterating to end it early.
 
     ``hold``: every step after the first success applies ``env.hold_action`` of the expert's action at that
-    success instead of asking the expert."""
+    success instead of asking the expert. ``noise``: the env executes the action plus N(0, noise²) on its
+    first ``env.action_dim`` entries (clipped to [-1, 1], drawn from a generator seeded by ``seed``); the
+    yielded action is the expert's own."""
     obs = env.reset(seed)
     held = None
+    rng = np.random.default_rng(seed) if noise > 0 else None
     for t in range(horizon):
         a = env.expert_action() if held is None else held
-        nxt, ok, info = env.step(a)
+        executed = a
+        if rng is not None:
+            executed = np.array(a, dtype=np.float32, copy=True)
+            k = int(getattr(env, "action_dim", executed.shape[-1]))
+            executed[:k] = np.clip(executed[:k] + noise * rng.standard_normal(k), -1.0, 1.0)
+        nxt, ok, info = env.step(executed)
         yield t, obs, a, ok, info
         if ok and hold and held is None:
             held = np.asarray(env.hold_action(a), np.float32)
@@ -91,14 +105,14 @@ def expert_steps(env, seed: int, horizon: int, hold: bool = False):
 
 
 def _run_episode(env, seed: int, horizon: int, tail: int, full: bool = False,
-                 hold: bool = False) -> tuple[Episode | None, int]:
+                 hold: bool = False, noise: float = 0.0) -> tuple[Episode | None, int]:
     """Roll out the expert from ``seed`` (``expert_steps``); returns (episode or None if it failed, steps).
 
     ``full`` (RL experts of return-scored suites, DMC): no success rule; the whole horizon is recorded and
     kept, with the rewards, the return and the task's true state / action widths in the episode's meta."""
     frames, proprio, state, actions, rewards = [], [], [], [], []
     success_at = -1
-    for t, obs, a, ok, info in expert_steps(env, seed, horizon, hold):
+    for t, obs, a, ok, info in expert_steps(env, seed, horizon, hold, noise):
         frames.append(obs["images"])
         proprio.append(obs["proprio"])
         state.append(obs["state"])
@@ -176,7 +190,7 @@ def _work(cfg: CollectConfig, job: dict, emit) -> None:
         while got < job["need"] and seed < job["max_attempts"]:
             t0 = time.perf_counter()
             ep, steps = _run_episode(env, demo_seed(seed), job["horizon"], cfg.tail, full=full,
-                                     hold=cfg.after_success == "hold")
+                                     hold=cfg.after_success == "hold", noise=cfg.action_noise)
             emit("ep" if ep is not None else "fail",
                  {"task": job["task"], "seed": seed, "steps": steps, "secs": time.perf_counter() - t0, "episode": ep})
             got += ep is not None
@@ -233,6 +247,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
                 "images": cfg.images}
     if cfg.starts:
         settings["starts"] = cfg.starts
+    if cfg.action_noise:  # recorded only when set: datasets without it were collected without noise
+        settings["action_noise"] = float(cfg.action_noise)
     rl = suite.rl_experts
     tasks_info = {t: asdict(suite.task(t)) for t in cfg.tasks}
     if rl:  # which expert made each task's demos: a dataset may gather tasks collected from several sources
@@ -254,7 +270,10 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         before.setdefault("starts", suite.start_protocol(None))
     if old:  # collected before the tail's actions were recorded: the expert's
         before.setdefault("after_success", UNRECORDED["after_success"])
-    clash = {k: (before[k], settings.get(k)) for k in SETTINGS_KEYS if k in before and before[k] != settings.get(k)}
+    if old:
+        before.setdefault("action_noise", 0.0)
+    now = {"action_noise": 0.0, **settings}
+    clash = {k: (before[k], now.get(k)) for k in SETTINGS_KEYS if k in before and before[k] != now.get(k)}
     if clash:
         raise SuiteError(f"{cfg.out} was collected with different settings "
                          f"({', '.join(f'{k}: {a!r} there, {b!r} now' for k, (a, b) in clash.items())}); "
