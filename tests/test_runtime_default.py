@@ -49,6 +49,10 @@ def test_auto_is_the_default_and_runs_onnx(ck, no_env):
     assert pol.describe()["accepts_new_instructions"] is True
     opts = pol.backend.net.session.get_session_options()  # idle workers stop spinning between paced requests
     assert opts.get_session_config_entry("session.force_spinning_stop") == "1"
+    from baku_client.runner import LocalPolicy  # the robot-side runner of the same export, no server
+
+    local = LocalPolicy(next(p.parent for p in Path(ck).rglob("baku_export.json")))
+    assert local.net.session.get_session_options().get_session_config_entry("session.force_spinning_stop") == "1"
     ref = Policy.from_checkpoint(ck, runtime="torch")
     assert ref.runtime == "torch" and ref.backend is None
     for t in range(3):

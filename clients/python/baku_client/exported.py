@@ -103,6 +103,12 @@ def _compare(name: str, want: list, got: list, where: str) -> None:
                               f"input has {g} there (shape {got}): the metadata does not belong to this model")
 
 
+# ONNX Runtime's intra-op workers keep spinning for tens of ms after every run by default. A robot asks every
+# 100 ms, so that spinning burned ~50 ms of CPU per request (half a core per 10 Hz robot) on a 2-vCPU Zen 3 and
+# competed with the caller's own threads and other processes; stopped when a run returns (and spinning again
+# inside the next run), the paced median was the same or better. The server and LocalPolicy both get it.
+SESSION_DEFAULTS = {"session.force_spinning_stop": "1"}
+
 class ExportedNetwork:
     """folder: an export folder. threads: ONNX Runtime intra-op threads (0 = its default). spin: let idle
     worker threads spin-wait (ONNX Runtime's default: lowest latency on free cores; False yields the CPU,
@@ -129,7 +135,7 @@ class ExportedNetwork:
         if not spin:
             opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        for key, value in (session_config or {}).items():
+        for key, value in {**SESSION_DEFAULTS, **(session_config or {})}.items():
             opts.add_session_config_entry(str(key), str(value))
         try:
             self.session = ort.InferenceSession(data, opts, providers=providers or ["CPUExecutionProvider"])

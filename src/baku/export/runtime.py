@@ -112,11 +112,6 @@ def ensure_export(model, meta: dict, export_dir, deterministic: bool = False, lo
         raise RuntimeUnavailable(f"--runtime onnx: {e}") from None
 
 
-# ONNX Runtime's intra-op workers keep spinning for tens of ms after every run by default. A robot asks every
-# 100 ms, so that spinning burned ~50 ms of CPU per request (half a core per 10 Hz robot) on a 2-vCPU Zen 3 and
-# competed with the server's own threads and other processes; stopped when a run returns (and spinning again
-# inside the next run), the paced median was the same or better (docs/performance.md, "At a robot's pace").
-SESSION_DEFAULTS = {"session.force_spinning_stop": "1"}
 
 
 class OnnxBackend:
@@ -135,7 +130,6 @@ class OnnxBackend:
     def __init__(self, folder, threads: int = 0, spin: bool = True, session_config: dict | None = None,
                  solo_threads: int = 0):
         check_runtime("onnx", mods=("onnxruntime",))  # running an export needs no exporter
-        session_config = {**SESSION_DEFAULTS, **(session_config or {})}
         self.net = ExportedNetwork(folder, threads=threads, spin=spin, session_config=session_config)
         self.solo = None
         if solo_threads > 0 and solo_threads != threads:
