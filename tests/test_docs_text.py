@@ -82,8 +82,9 @@ def test_the_file_check_finds_a_missing_file():
 def test_no_install_hint_names_the_index_s_other_baku():
     """The index's `baku` is another project: every hint says `baku-policy[...]` or the checkout's `.[...]`."""
     files = [*PAGES, *sorted((ROOT / "src").rglob("*.py")), *sorted((ROOT / "tests").glob("*.py"))]
-    wrong = re.compile(r"install\s+['\"]?baku\[")
+    wrong = re.compile(r"install\s+['\"]?baku\\?\[")  # also a regex that expects it: baku\[
     hits = [f"{f.relative_to(ROOT)}:{n}" for f in files for n, line in enumerate(f.read_text().splitlines(), 1)
             if wrong.search(line) and f.name != "test_docs_text.py"]
     assert not hits, hits
-    assert wrong.search("pip install 'baku[libero]'") and not wrong.search("pip install 'baku-policy[libero]'")
+    assert wrong.search("pip install 'baku[libero]'") and wrong.search(r"pip install 'baku\[libero")
+    assert not wrong.search("pip install 'baku-policy[libero]'")

@@ -9,6 +9,8 @@ observation before its action, so in a correctly aligned episode obs == state ==
 
 from __future__ import annotations
 
+import re
+
 import json
 
 import numpy as np
@@ -182,6 +184,8 @@ def test_rerender_without_the_simulator_says_what_to_install(tmp_path, monkeypat
 
     monkeypatch.setattr(suites, "get_suite", missing)
     write_timed(tmp_path / NAME)
-    with pytest.raises(DatasetError, match=r"--align rerender needs the LIBERO simulator: pip install 'baku\[libero"):
+    from baku.install import install_hint
+
+    with pytest.raises(DatasetError, match="--align rerender needs the LIBERO simulator: " + re.escape(install_hint("libero"))):
         import_hdf5(tmp_path / NAME, tmp_path / "out", Hdf5Options(align="rerender", progress=False))
     assert not (tmp_path / "out").exists() and not (tmp_path / "out.partial").exists()
