@@ -60,7 +60,7 @@ def parse_variants(spec: str) -> list[tuple[str, str, dict]]:
 
 
 def build(ck, runtime: str, keys: dict):
-    from baku.export.runtime import SESSION_DEFAULTS, ExportedNetwork
+    from baku_client.exported import SESSION_DEFAULTS, ExportedNetwork
     from baku.policy import Policy
 
     pol = Policy.from_checkpoint(ck, runtime=runtime, threads=keys.get("threads", 0), log=lambda s: None)
