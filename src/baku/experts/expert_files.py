@@ -73,8 +73,9 @@ def verify(path: Path, meta: dict, task: str) -> None:
         raise ExpertFileError(f"{path}: state/action widths {have} differ from the suite's {want} for {task}")
     if not path.is_file():
         raise ExpertFileError(f"{path}: the expert's weights file is missing")
-    if meta.get("sha256") and sha256(path) != meta["sha256"]:
-        raise ExpertFileError(f"{path}: checksum does not match its record (sha256 {sha256(path)[:12]}…, "
+    digest = sha256(path) if meta.get("sha256") else None
+    if digest is not None and digest != meta["sha256"]:
+        raise ExpertFileError(f"{path}: checksum does not match its record (sha256 {digest[:12]}…, "
                               f"recorded {meta['sha256'][:12]}…): the file was changed or damaged; refusing it")
 
 
@@ -98,12 +99,14 @@ def load_expert(source: str | os.PathLike, task: str):
     return fn
 
 
-def check_experts(source: str | os.PathLike, tasks: list[str]) -> None:
-    """Every task's expert loads, else one error listing each task that does not, and how to get it."""
-    bad = {}
+def check_experts(source: str | os.PathLike, tasks: list[str]) -> dict[str, dict]:
+    """Every task's expert record ({task: record}) once each has been verified, else one error listing each
+    task whose expert does not load, and how to get it."""
+    bad, records = {}, {}
     for t in tasks:
         try:
-            verify(*locate(source, t), t)
+            path, records[t] = locate(source, t)
+            verify(path, records[t], t)
         except ExpertFileError as e:
             bad[t] = str(e)
     if bad:
@@ -112,6 +115,7 @@ def check_experts(source: str | os.PathLike, tasks: list[str]) -> None:
         raise ExpertFileError(
             f"no usable expert for {len(bad)} of {len(tasks)} tasks: " + "; ".join(bad.values())
             + f". Train them with `baku experts dmc --tasks {names} --out {out}` and collect with `--experts {out}`")
+    return records
 
 
 def ship(folder: str | os.PathLike, tasks: list[str], command: str, dest: Path = SHIPPED_DIR,

@@ -241,7 +241,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     if suite.rl_experts:  # every task's expert must exist before anything is written
         from baku.experts.expert_files import check_experts
 
-        check_experts(cfg.experts or SHIPPED, cfg.tasks)
+        expert_records = check_experts(cfg.experts or SHIPPED, cfg.tasks)
     settings = {"suite": cfg.suite, "render": cfg.render, "image_size": cfg.image_size,
                 "camera_override": cfg.camera, "tail": cfg.tail, "after_success": cfg.after_success,
                 "images": cfg.images}
@@ -252,11 +252,9 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     rl = suite.rl_experts
     tasks_info = {t: asdict(suite.task(t)) for t in cfg.tasks}
     if rl:  # which expert made each task's demos: a dataset may gather tasks collected from several sources
-        from baku.experts.expert_files import locate
-
-        source = str(cfg.experts or SHIPPED)
         for t in cfg.tasks:
-            tasks_info[t]["experts"] = {"source": source, "sha256": locate(source, t)[1].get("sha256")}
+            tasks_info[t]["experts"] = {"source": str(cfg.experts or SHIPPED),
+                                        "sha256": expert_records[t].get("sha256")}
     info = {**settings, "fps": suite.fps, "action_meaning": suite.action_meaning,
             "source": f"baku collect {cfg.suite} ("
                       + ("RL experts; each task's in tasks_info)" if rl else "scripted experts)"), "goal_observable": True,
